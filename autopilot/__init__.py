@@ -1,0 +1,1 @@
+"""Per-vessel autopilot: the NN-DSC formation controller, the leader's guidance, and its process."""

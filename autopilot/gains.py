@@ -1,0 +1,131 @@
+"""Gains of the NN-DSC formation controller and the leader's autopilot, with named presets.
+
+`paper` holds every value of Section V; where the paper is silent the value is
+ours and documented here and in the README. `default` is the shipped tuning.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+
+from vehicle_sim.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class FormationGains:
+    # Command filter s_d = c/(s + c)·s_c (Section V).
+    command_filter_c: float
+    # Kinematic law (19) and adaptive law (20).
+    k_s: tuple[float, float]  # diag of k_s, 1/s
+    gamma_varrho: float  # Γ_ϱ
+    k_varrho: float  # σ-modification k_ϱ
+    delta: tuple[float, float]  # δ of the tanh terms Y1, Y2 (not given by the paper)
+    # DSC filters (23), (30): time constants γ1, γ2, γ3 in s.
+    gamma1_s: float
+    gamma2_s: float
+    gamma3_s: float
+    # Yaw-rate law (29).
+    k_r: float
+    # Kinetic law (41) with the NN (39) and adaptive laws (42).
+    k_nu: tuple[float, float]  # diag of k_ν: N per m/s, N·m per rad/s
+    gamma_w: float  # Γ_W
+    gamma_v: float  # Γ_V
+    k_w: float
+    k_v: float
+    k_h: float  # k_i1 of the auxiliary term h_i (not given by the paper)
+    hidden_neurons: int  # l
+    v_init_std: float  # std of the seeded random initial V̂ (0: the paper's all-zero start)
+    seed: int
+    # Pseudo-control hedging: the inertia the hedge divides the saturation excess by.
+    pch_inertia: tuple[float, float]  # kg, kg·m²
+    # Treatment of (21)-(22) when the virtual velocity ω̄ points behind the hull:
+    # False is the paper's ū = ‖ω̄‖ ≥ 0 with ψ̄ = λ + atan2(ω̄); True takes the other root,
+    # ψ̄ + π and ū < 0, so an overshooting follower slows down instead of turning round.
+    reverse_surge: bool
+    # Below this ‖ω̄‖ (m/s) the heading of ω̄ is meaningless and ψ̄ holds ψ_d.
+    omega_deadband_m_s: float
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            values = value if isinstance(value, tuple) else (value,)
+            for x in values:
+                if isinstance(x, bool):
+                    continue
+                if not math.isfinite(x):
+                    raise ConfigError(f"gain {f.name} must be finite, got {value!r}")
+                if x < 0 and f.name not in ("seed",):
+                    raise ConfigError(f"gain {f.name} must not be negative, got {value!r}")
+        for name in ("gamma1_s", "gamma2_s", "gamma3_s", "command_filter_c"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"gain {name} must be positive")
+        if min(self.delta) <= 0 or min(self.pch_inertia) <= 0:
+            raise ConfigError("gains delta and pch_inertia must be positive")
+        if self.hidden_neurons < 1:
+            raise ConfigError("gain hidden_neurons must be at least 1")
+
+    def with_values(self, **values: object) -> FormationGains:
+        """A copy with some values changed (validated); unknown names are a ConfigError."""
+        known = {f.name for f in fields(self)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ConfigError(f"unknown gain(s): {', '.join(unknown)}")
+        return replace(self, **values)  # type: ignore[arg-type]
+
+
+PAPER = FormationGains(
+    command_filter_c=0.1,
+    k_s=(5.0, 5.0),
+    gamma_varrho=100.0,
+    k_varrho=0.5,
+    delta=(1.0, 1.0),
+    gamma1_s=0.1,
+    gamma2_s=0.1,
+    gamma3_s=0.05,
+    k_r=2.0,
+    k_nu=(51.6, 13.8),
+    gamma_w=100.0,
+    gamma_v=100.0,
+    k_w=0.1,
+    k_v=0.1,
+    k_h=0.0,
+    hidden_neurons=8,
+    v_init_std=0.0,
+    seed=0,
+    pch_inertia=(25.8, 2.76),
+    reverse_surge=False,
+    omega_deadband_m_s=1e-6,
+)
+
+DEFAULT = replace(
+    PAPER,
+    k_s=(1.0, 1.0),
+    gamma1_s=0.03,
+    k_w=0.02,
+    k_v=0.02,
+    v_init_std=0.1,
+    reverse_surge=True,
+    omega_deadband_m_s=0.02,
+)
+
+PRESETS: dict[str, FormationGains] = {"paper": PAPER, "default": DEFAULT}
+
+
+def gains_by_name(name: str) -> FormationGains:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ConfigError(f"unknown gain preset {name!r} (known: {', '.join(PRESETS)})") from None
+
+
+@dataclass(frozen=True)
+class LeaderGains:
+    """The leader's own speed/heading autopilot (the paper does not give one)."""
+
+    lookahead_m: float = 2.0  # LOS path-following lookahead distance
+    surge_kp: float = 30.0  # N per m/s
+    surge_ki: float = 10.0  # N per m
+    heading_kp: float = 4.0  # N·m per rad
+    heading_kd: float = 6.0  # N·m per rad/s
+    heading_ki: float = 0.3  # N·m per rad·s

@@ -1,0 +1,1 @@
+"""Vessel dynamics, scenarios and the simulator processes of the ASV formation SITL stack."""

@@ -1,0 +1,138 @@
+"""The paper's figures as PNG files (matplotlib, no display needed)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from vehicle_sim.inprocess import RunRecord
+from vehicle_sim.metrics import position_errors
+
+
+def _save(fig: plt.Figure, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _rows(record: RunRecord) -> dict[int, int]:
+    return {int(v): k for k, v in enumerate(record.vessel_ids)}
+
+
+def trajectories(record: RunRecord, path: Path) -> Path:
+    """Figs. 2 and 9: the formation in the plane (east to the right, north up)."""
+    fig, ax = plt.subplots(figsize=(7, 6))
+    rows = _rows(record)
+    for v in record.scenario.vessels:
+        xy = record.states[:, rows[v.id], :2]
+        style = "r-" if not v.is_follower else "-"
+        label = f"{'L' if not v.is_follower else 'F'}{v.id}"
+        (line,) = ax.plot(xy[:, 1], xy[:, 0], style, lw=1.2, label=label)
+        for k in np.linspace(0, len(xy) - 1, 6).astype(int):
+            psi = record.states[k, rows[v.id], 2]
+            ax.annotate(
+                "",
+                xy=(xy[k, 1] + 0.6 * np.sin(psi), xy[k, 0] + 0.6 * np.cos(psi)),
+                xytext=(xy[k, 1], xy[k, 0]),
+                arrowprops={"arrowstyle": "->", "color": line.get_color()},
+            )
+    ax.set_xlabel("east y (m)")
+    ax.set_ylabel("north x (m)")
+    ax.set_aspect("equal")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    ax.set_title(f"{record.scenario.name}: formation trajectories")
+    return _save(fig, path)
+
+
+def nn_approximation(record: RunRecord, channel: int, path: Path) -> Path:
+    """Figs. 3 (surge, channel 0) and 4 (yaw, channel 1): NN output against the true f_i."""
+    name, unit = (("surge", "N"), ("yaw", "N·m"))[channel]
+    f = len(record.follower_ids)
+    fig, axes = plt.subplots(f, 1, figsize=(8, 1.8 * f + 0.6), sharex=True, squeeze=False)
+    for j, ax in enumerate(axes[:, 0]):
+        ax.plot(record.t_s, record.f_true[:, j, channel], "k-", lw=1.0, label="true f")
+        ax.plot(record.t_s, record.nn_output[:, j, channel], "r--", lw=1.0, label="NN Ŵᵀσ(V̂ᵀξ)")
+        lo, hi = np.percentile(record.f_true[:, j, channel], [1, 99])
+        pad = 0.2 * (hi - lo + 1e-9)
+        ax.set_ylim(lo - pad, hi + pad)
+        ax.set_ylabel(f"F{record.follower_ids[j]} ({unit})")
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(loc="upper right")
+    axes[0, 0].set_title(f"NN approximation of the uncertain dynamics in {name}")
+    axes[-1, 0].set_xlabel("t (s)")
+    return _save(fig, path)
+
+
+def control_efforts(record: RunRecord, path: Path) -> Path:
+    """Fig. 5: τ_u and τ_r of the followers."""
+    rows = _rows(record)
+    fig, (a, b) = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
+    for fid in record.follower_ids:
+        a.plot(record.t_s, record.tau[:, rows[int(fid)], 0], lw=0.8, label=f"F{fid}")
+        b.plot(record.t_s, record.tau[:, rows[int(fid)], 1], lw=0.8, label=f"F{fid}")
+    a.set_ylabel("τ_u (N)")
+    b.set_ylabel("τ_r (N·m)")
+    b.set_xlabel("t (s)")
+    for ax in (a, b):
+        ax.grid(alpha=0.3)
+    a.legend(ncol=4)
+    a.set_title("Control efforts of the followers")
+    return _save(fig, path)
+
+
+def _state_plot(record: RunRecord, column: int, ylabel: str, title: str, path: Path) -> Path:
+    rows = _rows(record)
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    for v in record.scenario.vessels:
+        y = record.states[:, rows[v.id], column]
+        if column == 2:
+            y = np.unwrap(y)
+        style = {"color": "r", "lw": 1.6} if not v.is_follower else {"lw": 0.9}
+        ax.plot(record.t_s, y, label=f"{'L' if not v.is_follower else 'F'}{v.id}", **style)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(ncol=5)
+    ax.set_title(title)
+    return _save(fig, path)
+
+
+def formation_errors(record: RunRecord, path: Path) -> Path:
+    """Fig. 8: position error of each follower (NN-DSC against model-based where both run)."""
+    rows = _rows(record)
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    for j, fid in enumerate(record.follower_ids):
+        spec = record.scenario.vessel(int(fid))
+        err = position_errors(
+            record.t_s,
+            record.states[:, rows[int(fid)], :2],
+            record.states[:, record.leader_rows[j], :2],
+            record.s_c[j],
+        )
+        ax.plot(record.t_s, err, lw=1.0, label=f"F{fid} ({spec.controller.value})")
+    ax.set_yscale("log")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("position error (m)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend()
+    ax.set_title("Formation position error")
+    return _save(fig, path)
+
+
+def write_all(record: RunRecord, out_dir: Path) -> list[Path]:
+    return [
+        trajectories(record, out_dir / "fig2_trajectories.png"),
+        nn_approximation(record, 0, out_dir / "fig3_nn_surge.png"),
+        nn_approximation(record, 1, out_dir / "fig4_nn_yaw.png"),
+        control_efforts(record, out_dir / "fig5_control_efforts.png"),
+        _state_plot(record, 3, "u (m/s)", "Surge speeds", out_dir / "fig6_surge_speeds.png"),
+        _state_plot(record, 2, "ψ (rad)", "Yaw angles", out_dir / "fig7_yaw_angles.png"),
+        formation_errors(record, out_dir / "fig8_formation_errors.png"),
+    ]

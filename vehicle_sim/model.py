@@ -1,0 +1,180 @@
+"""3-DOF surface-vessel model of the paper, eqs. (1)-(7), vectorised over vessels.
+
+Vocabulary follows Fossen: η = [x, y, ψ] (north m, east m, yaw rad, NED),
+ν = [u, v, r] (surge m/s, sway m/s, yaw rate rad/s, body frame),
+τ = [τ_u, 0, τ_r] (surge force N, yaw moment N·m; the hull is underactuated).
+Pure maths: no I/O.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from vehicle_sim.errors import ConfigError
+
+FloatArray = np.ndarray
+
+
+@dataclass(frozen=True)
+class VesselModel:
+    """Rigid-body + added-mass inertia, Coriolis and damping of one hull type.
+
+    Damping entries have the common form of both CyberShip II parameter sets
+    (see shared/reference/vessel_model.md):
+        d11 = d11_0 + d11_abs_u·|u| + d11_uu·u²
+        d22 = d22_0 + d22_abs_v·|v| + d22_abs_r·|r|   (and likewise d23, d32, d33)
+    """
+
+    name: str
+    m11: float  # kg
+    m22: float  # kg
+    m23: float  # kg·m
+    m32: float  # kg·m
+    m33: float  # kg·m²
+    d11_0: float
+    d11_abs_u: float
+    d11_uu: float
+    d22_0: float
+    d22_abs_v: float
+    d22_abs_r: float
+    d23_0: float
+    d23_abs_v: float
+    d23_abs_r: float
+    d32_0: float
+    d32_abs_v: float
+    d32_abs_r: float
+    d33_0: float
+    d33_abs_v: float
+    d33_abs_r: float
+
+    @property
+    def m33_bar(self) -> float:
+        """Yaw inertia of the reduced surge/yaw model (6) with the sway dynamics eliminated.
+
+        m33 − m32·m23/m22: with m23 = 0 (the paper's choice of origin) this is m33; with
+        m23 ≠ 0 it makes (6) exact, so the model-based law (54) really has exact knowledge.
+        """
+        return self.m33 - self.m32 * self.m23 / self.m22
+
+
+# CyberShip II as simplified by Do & Pan (2006), the default.
+DO_PAN = VesselModel(
+    name="do-pan",
+    m11=25.8, m22=33.8, m23=6.2, m32=6.2, m33=2.76,
+    d11_0=12.0, d11_abs_u=2.5, d11_uu=0.0,
+    d22_0=17.0, d22_abs_v=4.5, d22_abs_r=0.0,
+    d23_0=0.2, d23_abs_v=0.0, d23_abs_r=0.0,
+    d32_0=0.5, d32_abs_v=0.0, d32_abs_r=0.0,
+    d33_0=0.5, d33_abs_v=0.0, d33_abs_r=0.1,
+)  # fmt: skip
+
+# Full CyberShip II, Skjetne, Smogeli & Fossen, MIC 25(1), 2004 (d = −hydrodynamic coefficient).
+MIC2004 = VesselModel(
+    name="mic2004",
+    m11=25.8, m22=33.8, m23=1.0948, m32=1.0948, m33=2.76,
+    d11_0=0.72253, d11_abs_u=1.32742, d11_uu=5.86643,
+    d22_0=0.88965, d22_abs_v=36.47287, d22_abs_r=0.805,
+    d23_0=7.250, d23_abs_v=0.845, d23_abs_r=3.450,
+    d32_0=-0.03130, d32_abs_v=-3.95645, d32_abs_r=-0.130,
+    d33_0=1.900, d33_abs_v=0.080, d33_abs_r=0.750,
+)  # fmt: skip
+
+MODELS: dict[str, VesselModel] = {m.name: m for m in (DO_PAN, MIC2004)}
+
+
+def model_by_name(name: str) -> VesselModel:
+    try:
+        return MODELS[name]
+    except KeyError:
+        raise ConfigError(
+            f"unknown vessel model {name!r} (known: {', '.join(sorted(MODELS))})"
+        ) from None
+
+
+@dataclass(frozen=True)
+class Perturbations:
+    """The paper's Section V perturbations, each switchable."""
+
+    unmodelled: bool = True  # g(ν) on the left-hand side of (2)
+    disturbance: bool = True  # τ_w(t) on the right-hand side of (2)
+
+
+@dataclass(frozen=True)
+class ActuatorLimits:
+    surge_force_min_n: float = 0.0
+    surge_force_max_n: float = 15.0
+    yaw_moment_max_nm: float = 4.0
+
+    def clip(self, tau: FloatArray) -> FloatArray:
+        """Saturate [τ_u, τ_r] of shape (..., 2)."""
+        out = np.empty_like(tau)
+        np.clip(tau[..., 0], self.surge_force_min_n, self.surge_force_max_n, out=out[..., 0])
+        np.clip(tau[..., 1], -self.yaw_moment_max_nm, self.yaw_moment_max_nm, out=out[..., 1])
+        return out
+
+
+def damping(model: VesselModel, nu: FloatArray) -> tuple[FloatArray, ...]:
+    """(d11, d22, d23, d32, d33) of D(ν), each of shape (N,)."""
+    u, v, r = nu[..., 0], nu[..., 1], nu[..., 2]
+    au, av, ar = np.abs(u), np.abs(v), np.abs(r)
+    d11 = model.d11_0 + model.d11_abs_u * au + model.d11_uu * u * u
+    d22 = model.d22_0 + model.d22_abs_v * av + model.d22_abs_r * ar
+    d23 = model.d23_0 + model.d23_abs_v * av + model.d23_abs_r * ar
+    d32 = model.d32_0 + model.d32_abs_v * av + model.d32_abs_r * ar
+    d33 = model.d33_0 + model.d33_abs_v * av + model.d33_abs_r * ar
+    return d11, d22, d23, d32, d33
+
+
+def coriolis_damping_forces(model: VesselModel, nu: FloatArray) -> FloatArray:
+    """C(ν)ν + D(ν)ν of (2), shape (N, 3)."""
+    u, v, r = nu[..., 0], nu[..., 1], nu[..., 2]
+    d11, d22, d23, d32, d33 = damping(model, nu)
+    c13 = -model.m22 * v - model.m23 * r  # c31 = −c13
+    c23 = model.m11 * u  # c32 = −c23
+    out = np.empty_like(nu)
+    out[..., 0] = c13 * r + d11 * u
+    out[..., 1] = c23 * r + d22 * v + d23 * r
+    out[..., 2] = -c13 * u - c23 * v + d32 * v + d33 * r
+    return out
+
+
+def unmodelled_dynamics(nu: FloatArray) -> FloatArray:
+    """g(ν) of Section V, shape (N, 3)."""
+    u, v, r = nu[..., 0], nu[..., 1], nu[..., 2]
+    g = np.empty_like(nu)
+    g[..., 0] = 0.0122 * u * v + 0.0142 * v * v
+    g[..., 1] = 0.09 * v * v * r
+    g[..., 2] = 0.0257 * u * r + 0.0193 * r * r * v
+    return g
+
+
+def environmental_disturbance(t_s: float) -> FloatArray:
+    """τ_w(t) of Section V, shape (3,): the same for every vessel."""
+    return np.array(
+        [
+            -3.0 * np.cos(0.5 * t_s) * np.cos(t_s)
+            + 0.3 * np.sin(0.3 * t_s) * np.cos(0.8 * t_s)
+            - 3.0,
+            0.1 * np.cos(0.1 * t_s),
+            0.6 * np.sin(t_s) * np.cos(0.2 * t_s),
+        ]
+    )
+
+
+def reduce_to_surge_yaw(model: VesselModel, force: FloatArray) -> FloatArray:
+    """Map a 3-DOF generalised force (N, 3) to the surge/yaw channels of (6), shape (N, 2).
+
+    The yaw row subtracts m32/m22 times the sway row, as in the definitions of
+    C̄, D̄, ḡ and τ̄_w below (6).
+    """
+    out = np.empty(force.shape[:-1] + (2,))
+    out[..., 0] = force[..., 0]
+    out[..., 1] = force[..., 2] - (model.m32 / model.m22) * force[..., 1]
+    return out
+
+
+def surge_yaw_inertia(model: VesselModel) -> FloatArray:
+    """Diagonal of M̄ in (6): [m11, m33_bar]."""
+    return np.array([model.m11, model.m33_bar])

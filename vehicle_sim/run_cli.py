@@ -1,0 +1,95 @@
+"""`asv-run`: the in-process runner (plant and all controllers in one process)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from tqdm import tqdm
+
+from autopilot.gains import PRESETS, gains_by_name
+from vehicle_sim import figures
+from vehicle_sim.cli_common import output_dir, positive_float, run_main
+from vehicle_sim.inprocess import run
+from vehicle_sim.run_output import fleet_metrics, write_metrics_json, write_trajectories_csv
+from vehicle_sim.scenario import ControllerKind, controller_kind, load_scenario, shipped_scenarios
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="asv-run",
+        description="Run a formation scenario in one process and write metrics, trajectories and figures.",
+    )
+    p.add_argument(
+        "--scenario",
+        default="paper-line",
+        help=f"a shipped scenario ({', '.join(shipped_scenarios())}) or a path to a TOML file",
+    )
+    p.add_argument("--duration", type=positive_float, default=100.0, help="simulated seconds (100)")
+    p.add_argument("--dt", type=positive_float, default=0.01, help="step in seconds (0.01)")
+    p.add_argument(
+        "--gains", default="default", choices=sorted(PRESETS), help="gain preset (default)"
+    )
+    p.add_argument(
+        "--controller",
+        choices=[k.value for k in ControllerKind],
+        help="override every follower's controller",
+    )
+    p.add_argument("--out", type=Path, default=None, help="run directory (runs/<scenario>)")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def _main(argv: list[str] | None) -> int:
+    args = parser().parse_args(argv)
+    scenario = load_scenario(args.scenario)
+    if args.controller:
+        scenario = scenario.with_controller(controller_kind(args.controller))
+    gains = gains_by_name(args.gains)
+    out = output_dir(args.out or Path("runs") / scenario.name)
+    steps = int(round(args.duration / args.dt)) + 1
+    bar = tqdm(total=steps, unit="step", disable=args.quiet, desc=scenario.name, file=sys.stderr)
+    done = [0]
+
+    def progress(k: int) -> None:
+        bar.update(k - done[0])
+        done[0] = k
+
+    start = time.perf_counter()
+    record = run(scenario, gains, args.duration, args.dt, progress=progress)
+    wall = time.perf_counter() - start
+    bar.close()
+    write_trajectories_csv(
+        out / "trajectories.csv", record.t_s, record.vessel_ids, record.states, record.tau
+    )
+    metrics = fleet_metrics(scenario, record.t_s, record.vessel_ids, record.states, record.tau)
+    header = {
+        "scenario": scenario.name,
+        "gains": args.gains,
+        "duration_s": args.duration,
+        "dt_s": args.dt,
+        "wall_s": wall,
+    }
+    write_metrics_json(out / "metrics.json", header, metrics)
+    if not args.no_figures:
+        figures.write_all(record, out)
+    print(f"{scenario.name}: {args.duration:g} s simulated in {wall:.2f} s wall -> {out}")
+    for m in metrics:
+        print(
+            f"  F{m.id} ({m.controller}) -> L{m.leader}: steady position error "
+            f"{m.steady_pos_err_rms_m:.3f} m RMS, tau_u after 10 s "
+            f"[{m.tau_u_range_after_10s_n[0]:.2f}, {m.tau_u_range_after_10s_n[1]:.2f}] N, "
+            f"tau_r [{m.tau_r_range_after_10s_nm[0]:.2f}, {m.tau_r_range_after_10s_nm[1]:.2f}] N·m"
+        )
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_main("asv-run", lambda: _main(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,89 @@
+"""What a run leaves in its run directory: trajectories.csv and metrics.json.
+
+Both runners (`asv-run` and `asv-sitl`) write these with the same functions, so
+their files can be compared line for line.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from vehicle_sim.metrics import FollowerMetrics, follower_metrics
+from vehicle_sim.model import FloatArray
+from vehicle_sim.scenario import Scenario
+
+TRAJECTORY_COLUMNS = (
+    "t_s",
+    "id",
+    "x_m",
+    "y_m",
+    "psi_rad",
+    "u_m_s",
+    "v_m_s",
+    "r_rad_s",
+    "tau_u_n",
+    "tau_r_nm",
+)
+
+
+def write_trajectories_csv(
+    path: Path, t_s: FloatArray, vessel_ids: FloatArray, states: FloatArray, tau: FloatArray
+) -> None:
+    """One row per vessel per step; states (K, N, 6), tau (K, N, 2)."""
+    k, n = states.shape[:2]
+    table = np.empty((k * n, len(TRAJECTORY_COLUMNS)))
+    table[:, 0] = np.repeat(t_s, n)
+    table[:, 1] = np.tile(vessel_ids, k)
+    table[:, 2:8] = states.reshape(k * n, 6)
+    table[:, 8:10] = tau.reshape(k * n, 2)
+    fmt = ["%.4f", "%d"] + ["%.9g"] * 8
+    np.savetxt(
+        path, table, fmt=fmt, delimiter=",", header=",".join(TRAJECTORY_COLUMNS), comments=""
+    )
+
+
+def read_trajectories_csv(path: Path) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """(t_s (K,), vessel_ids (N,), states (K, N, 6), tau (K, N, 2)) from write_trajectories_csv."""
+    table = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    ids = np.unique(table[:, 1]).astype(int)
+    order = np.lexsort((table[:, 1], table[:, 0]))
+    table = table[order]
+    t = np.unique(table[:, 0])
+    n = len(ids)
+    k = len(table) // n
+    states = table[: k * n, 2:8].reshape(k, n, 6)
+    tau = table[: k * n, 8:10].reshape(k, n, 2)
+    return t[:k], ids, states, tau
+
+
+def fleet_metrics(
+    scenario: Scenario, t_s: FloatArray, vessel_ids: FloatArray, states: FloatArray, tau: FloatArray
+) -> list[FollowerMetrics]:
+    rows = {int(v): k for k, v in enumerate(vessel_ids)}
+    lim = scenario.limits
+    return [
+        follower_metrics(
+            vessel_id=v.id,
+            leader_id=int(v.leader),
+            controller=v.controller.value,
+            t_s=t_s,
+            states=states[:, rows[v.id]],
+            leader_states=states[:, rows[v.leader]],
+            tau=tau[:, rows[v.id]],
+            s_c=np.array([v.range_m, v.bearing_rad]),
+            tau_limits=(lim.surge_force_min_n, lim.surge_force_max_n, lim.yaw_moment_max_nm),
+        )
+        for v in scenario.followers
+        if v.leader is not None
+    ]
+
+
+def write_metrics_json(
+    path: Path, header: dict[str, object], followers: list[FollowerMetrics]
+) -> dict[str, object]:
+    doc = {**header, "followers": [m.as_dict() for m in followers]}
+    path.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+    return doc

@@ -1,0 +1,314 @@
+"""Scenarios as data: TOML files naming the vessels, their start poses, the formation
+graph, the commands (ρ_c, λ_c), the leaders' paths, the model and the perturbations.
+
+See README.md, "Scenario files", for the format. Parsing reports the first problem
+as a ConfigError with a message that names the file and the field.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path as FsPath
+from typing import Any
+
+from autopilot.leader import CirclePath, LinePath, Path, SinePath, WaypointPath
+from vehicle_sim.errors import ConfigError
+from vehicle_sim.model import ActuatorLimits, Perturbations, VesselModel, model_by_name
+
+
+class ControllerKind(enum.Enum):
+    NN_DSC = "nn-dsc"  # (19), (29), (41)
+    MODEL_BASED = "model-based"  # (19), (29), (54)
+
+
+def controller_kind(name: str) -> ControllerKind:
+    try:
+        return ControllerKind(name)
+    except ValueError:
+        known = ", ".join(k.value for k in ControllerKind)
+        raise ConfigError(f"unknown controller {name!r} (known: {known})") from None
+
+
+@dataclass(frozen=True)
+class VesselSpec:
+    id: int  # also the vessel's MAVLink system id
+    north_m: float
+    east_m: float
+    yaw_rad: float
+    leader: int | None = None  # id of the vessel it follows; None for a formation leader
+    range_m: float = 0.0  # commanded ρ_c
+    bearing_rad: float = 0.0  # commanded λ_c (bearing from the follower to its leader)
+    controller: ControllerKind = ControllerKind.NN_DSC
+    path: Path | None = None  # a leader's path
+
+    @property
+    def is_follower(self) -> bool:
+        return self.leader is not None
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str
+    model: VesselModel
+    perturbations: Perturbations
+    limits: ActuatorLimits
+    vessels: tuple[VesselSpec, ...]
+    index: dict[int, int] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "index", {v.id: i for i, v in enumerate(self.vessels)})
+
+    @property
+    def followers(self) -> tuple[VesselSpec, ...]:
+        return tuple(v for v in self.vessels if v.is_follower)
+
+    @property
+    def leaders(self) -> tuple[VesselSpec, ...]:
+        return tuple(v for v in self.vessels if not v.is_follower)
+
+    def vessel(self, vessel_id: int) -> VesselSpec:
+        return self.vessels[self.index[vessel_id]]
+
+    def with_controller(self, kind: ControllerKind) -> Scenario:
+        """Every follower on `kind` (the runners' --controller override)."""
+        vessels = tuple(
+            VesselSpec(**{**v.__dict__, "controller": kind}) if v.is_follower else v
+            for v in self.vessels
+        )
+        return Scenario(
+            self.name, self.description, self.model, self.perturbations, self.limits, vessels
+        )
+
+
+def shipped_scenarios() -> list[str]:
+    files = resources.files("vehicle_sim.scenarios")
+    return sorted(p.name[:-5] for p in files.iterdir() if p.name.endswith(".toml"))
+
+
+def load_scenario(name_or_path: str) -> Scenario:
+    """A shipped scenario by name (e.g. "paper-line") or a TOML file by path."""
+    path = FsPath(name_or_path)
+    if path.suffix == ".toml" or path.exists():
+        try:
+            text = path.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ConfigError(f"cannot read scenario file {name_or_path}: {exc.strerror}") from None
+        return parse_scenario(text, source=str(path))
+    if name_or_path in shipped_scenarios():
+        text = (resources.files("vehicle_sim.scenarios") / f"{name_or_path}.toml").read_text()
+        return parse_scenario(text, source=name_or_path)
+    known = ", ".join(shipped_scenarios())
+    raise ConfigError(f"unknown scenario {name_or_path!r} (shipped: {known}; or a path to a .toml)")
+
+
+def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: malformed TOML: {exc}") from None
+    return _Parser(source).scenario(doc)
+
+
+class _Parser:
+    def __init__(self, source: str) -> None:
+        self.source = source
+
+    def fail(self, where: str, message: str) -> ConfigError:
+        return ConfigError(f"{self.source}: {where}: {message}")
+
+    def table(self, doc: dict[str, Any], key: str, where: str) -> dict[str, Any]:
+        value = doc.get(key, {})
+        if not isinstance(value, dict):
+            raise self.fail(where, f"{key} must be a table")
+        return value
+
+    def number(
+        self, doc: dict[str, Any], key: str, where: str, default: float | None = None
+    ) -> float:
+        if key not in doc:
+            if default is None:
+                raise self.fail(where, f"missing {key}")
+            return default
+        value = doc[key]
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise self.fail(where, f"{key} must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise self.fail(where, f"{key} must be finite, got {value!r}")
+        return float(value)
+
+    def flag(self, doc: dict[str, Any], key: str, where: str, default: bool) -> bool:
+        value = doc.get(key, default)
+        if not isinstance(value, bool):
+            raise self.fail(where, f"{key} must be true or false, got {value!r}")
+        return value
+
+    def check_keys(self, doc: dict[str, Any], allowed: set[str], where: str) -> None:
+        unknown = sorted(set(doc) - allowed)
+        if unknown:
+            raise self.fail(where, f"unknown key(s) {', '.join(unknown)}")
+
+    def scenario(self, doc: dict[str, Any]) -> Scenario:
+        self.check_keys(
+            doc,
+            {"name", "description", "model", "perturbations", "actuators", "vessels"},
+            "top level",
+        )
+        name = doc.get("name", FsPath(self.source).stem)
+        model_name = doc.get("model", "do-pan")
+        if not isinstance(name, str) or not isinstance(model_name, str):
+            raise self.fail("top level", "name and model must be strings")
+        try:
+            model = model_by_name(model_name)
+        except ConfigError as exc:
+            raise self.fail("model", str(exc)) from None
+        pert = self.table(doc, "perturbations", "perturbations")
+        self.check_keys(pert, {"unmodelled", "disturbance"}, "perturbations")
+        perturbations = Perturbations(
+            unmodelled=self.flag(pert, "unmodelled", "perturbations", True),
+            disturbance=self.flag(pert, "disturbance", "perturbations", True),
+        )
+        limits = self.limits(self.table(doc, "actuators", "actuators"))
+        raw_vessels = doc.get("vessels")
+        if not isinstance(raw_vessels, list) or not raw_vessels:
+            raise self.fail("vessels", "at least one [[vessels]] entry is needed")
+        vessels = tuple(self.vessel(v, k) for k, v in enumerate(raw_vessels))
+        self.check_graph(vessels)
+        return Scenario(
+            name=name,
+            description=str(doc.get("description", "")),
+            model=model,
+            perturbations=perturbations,
+            limits=limits,
+            vessels=vessels,
+        )
+
+    def limits(self, doc: dict[str, Any]) -> ActuatorLimits:
+        where = "actuators"
+        self.check_keys(doc, {"surge_force_min_n", "surge_force_max_n", "yaw_moment_max_nm"}, where)
+        d = ActuatorLimits()
+        lo = self.number(doc, "surge_force_min_n", where, d.surge_force_min_n)
+        hi = self.number(doc, "surge_force_max_n", where, d.surge_force_max_n)
+        yaw = self.number(doc, "yaw_moment_max_nm", where, d.yaw_moment_max_nm)
+        if not lo < hi or yaw <= 0 or hi <= 0:
+            raise self.fail(where, "need surge_force_min_n < surge_force_max_n, both limits > 0")
+        return ActuatorLimits(lo, hi, yaw)
+
+    def vessel(self, doc: Any, k: int) -> VesselSpec:
+        where = f"vessels[{k}]"
+        if not isinstance(doc, dict):
+            raise self.fail(where, "must be a table")
+        self.check_keys(
+            doc,
+            {
+                "id",
+                "north_m",
+                "east_m",
+                "yaw_deg",
+                "leader",
+                "range_m",
+                "bearing_deg",
+                "controller",
+                "path",
+            },
+            where,
+        )
+        vid = doc.get("id")
+        if isinstance(vid, bool) or not isinstance(vid, int) or not 1 <= vid <= 255:
+            raise self.fail(
+                where, f"id must be an integer in 1..255 (a MAVLink system id), got {vid!r}"
+            )
+        where = f"vessel {vid}"
+        north = self.number(doc, "north_m", where)
+        east = self.number(doc, "east_m", where)
+        yaw = math.radians(self.number(doc, "yaw_deg", where, 0.0))
+        leader = doc.get("leader")
+        if leader is None:
+            if "path" not in doc:
+                raise self.fail(
+                    where, "a vessel needs either a leader (follower) or a path (leader)"
+                )
+            for key in ("range_m", "bearing_deg", "controller"):
+                if key in doc:
+                    raise self.fail(where, f"{key} is for followers; this vessel has no leader")
+            return VesselSpec(vid, north, east, yaw, path=self.path(doc["path"], where))
+        if isinstance(leader, bool) or not isinstance(leader, int):
+            raise self.fail(where, f"leader must be a vessel id, got {leader!r}")
+        if "path" in doc:
+            raise self.fail(where, "a follower has a leader, not a path")
+        range_m = self.number(doc, "range_m", where)
+        if range_m <= 0:
+            raise self.fail(where, f"range_m must be positive, got {range_m}")
+        bearing = math.radians(self.number(doc, "bearing_deg", where))
+        kind_name = doc.get("controller", ControllerKind.NN_DSC.value)
+        try:
+            kind = controller_kind(str(kind_name))
+        except ConfigError as exc:
+            raise self.fail(where, str(exc)) from None
+        return VesselSpec(vid, north, east, yaw, leader, range_m, bearing, kind)
+
+    def path(self, doc: Any, where: str) -> Path:
+        where = f"{where} path"
+        if not isinstance(doc, dict):
+            raise self.fail(where, "must be a table")
+        kind = doc.get("kind")
+        speed = self.number(doc, "speed_m_s", where)
+        if speed <= 0:
+            raise self.fail(where, f"speed_m_s must be positive, got {speed}")
+        if kind == "line":
+            self.check_keys(doc, {"kind", "speed_m_s"}, where)
+            return LinePath(speed)
+        if kind == "sine":
+            self.check_keys(doc, {"kind", "speed_m_s", "amplitude_m", "wavelength_m"}, where)
+            wavelength = self.number(doc, "wavelength_m", where)
+            if wavelength <= 0:
+                raise self.fail(where, "wavelength_m must be positive")
+            return SinePath(speed, self.number(doc, "amplitude_m", where), wavelength)
+        if kind == "circle":
+            self.check_keys(doc, {"kind", "speed_m_s", "radius_m"}, where)
+            radius = self.number(doc, "radius_m", where)
+            if radius == 0:
+                raise self.fail(where, "radius_m must not be zero")
+            return CirclePath(speed, radius)
+        if kind == "waypoints":
+            self.check_keys(doc, {"kind", "speed_m_s", "waypoints_ne"}, where)
+            points = doc.get("waypoints_ne")
+            if not isinstance(points, list) or not points:
+                raise self.fail(where, "waypoints_ne must be a non-empty list of [north_m, east_m]")
+            parsed: list[tuple[float, float]] = []
+            for p in points:
+                if not (isinstance(p, list) and len(p) == 2):
+                    raise self.fail(where, f"waypoint {p!r} is not [north_m, east_m]")
+                ne = self.number({"n": p[0]}, "n", where), self.number({"e": p[1]}, "e", where)
+                if parsed and ne == parsed[-1]:
+                    raise self.fail(where, "two consecutive waypoints are equal")
+                parsed.append(ne)
+            return WaypointPath(speed, tuple(parsed))
+        raise self.fail(where, f"kind must be line, sine, circle or waypoints, got {kind!r}")
+
+    def check_graph(self, vessels: tuple[VesselSpec, ...]) -> None:
+        ids = [v.id for v in vessels]
+        seen: set[int] = set()
+        for vid in ids:
+            if vid in seen:
+                raise self.fail("vessels", f"vessel id {vid} appears twice")
+            seen.add(vid)
+        leader_of = {v.id: v.leader for v in vessels}
+        for v in vessels:
+            if v.leader is not None and v.leader not in leader_of:
+                raise self.fail(f"vessel {v.id}", f"its leader {v.leader} does not exist")
+            if v.leader == v.id:
+                raise self.fail(f"vessel {v.id}", "follows itself")
+        for v in vessels:
+            chain = [v.id]
+            current = v.leader
+            while current is not None:
+                if current in chain:
+                    cycle = " -> ".join(str(c) for c in [*chain[chain.index(current) :], current])
+                    raise self.fail("vessels", f"the formation graph has a cycle: {cycle}")
+                chain.append(current)
+                current = leader_of[current]
