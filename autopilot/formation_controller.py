@@ -106,11 +106,11 @@ class FormationController:
         r_d(0) = r̄(0): see controller_notes.md, pitfalls 1 and 7.
         """
         g = self.gains
-        n, l = self.count, g.hidden_neurons
-        v_hat = np.empty((n, XI_DIM, l))
+        n, neurons = self.count, g.hidden_neurons
+        v_hat = np.empty((n, XI_DIM, neurons))
         for f, vessel_id in enumerate(np.asarray(vessel_ids, dtype=int)):
             rng = np.random.default_rng([g.seed, int(vessel_id)])
-            v_hat[f] = g.v_init_std * rng.standard_normal((XI_DIM, l))
+            v_hat[f] = g.v_init_std * rng.standard_normal((XI_DIM, neurons))
         s_d = np.array(s, dtype=float)
         varrho_hat = np.zeros((n, 2))
         virtual = self._virtual(s, s_d, s_c, varrho_hat, psi_ref=np.asarray(psi, dtype=float))
@@ -121,7 +121,7 @@ class FormationController:
             psi_d=virtual.psi_bar,
             u_d=virtual.u_bar,
             r_d=-g.k_r * psi_e,
-            w_hat=np.zeros((n, l, 2)),
+            w_hat=np.zeros((n, neurons, 2)),
             v_hat=v_hat,
         )
 

@@ -36,7 +36,7 @@ def los_rate(follower: FloatArray, leader: FloatArray) -> FloatArray:
 
 def b_matrix(rho_m: FloatArray) -> FloatArray:
     """B = diag(−1, −1/ρ) of (12), shape (F, 2, 2)."""
-    b = np.zeros(rho_m.shape + (2, 2))
+    b = np.zeros((*rho_m.shape, 2, 2))
     b[:, 0, 0] = -1.0
     b[:, 1, 1] = -1.0 / rho_m
     return b

@@ -61,7 +61,7 @@ def run(
     progress: Callable[[int], None] | None = None,
 ) -> RunRecord:
     """Integrate the closed loop for `duration_s`; `progress(steps_done)` every 1 % of the run."""
-    steps = int(round(duration_s / dt_s)) + 1
+    steps = round(duration_s / dt_s) + 1
     fleet = FleetControl(scenario, scenario.vessels, gains, leader_gains)
     dynamics = Dynamics(scenario.model, scenario.perturbations)
     n, f = len(scenario.vessels), len(fleet.followers)

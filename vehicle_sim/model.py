@@ -169,7 +169,7 @@ def reduce_to_surge_yaw(model: VesselModel, force: FloatArray) -> FloatArray:
     The yaw row subtracts m32/m22 times the sway row, as in the definitions of
     C̄, D̄, ḡ and τ̄_w below (6).
     """
-    out = np.empty(force.shape[:-1] + (2,))
+    out = np.empty((*force.shape[:-1], 2))
     out[..., 0] = force[..., 0]
     out[..., 1] = force[..., 2] - (model.m32 / model.m22) * force[..., 1]
     return out

@@ -20,7 +20,7 @@ from vehicle_sim.scenario import ControllerKind, controller_kind, load_scenario,
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="asv-run",
-        description="Run a formation scenario in one process and write metrics, trajectories and figures.",
+        description="Run a scenario in one process; write metrics, trajectories, figures.",
     )
     p.add_argument(
         "--scenario",
@@ -50,7 +50,7 @@ def _main(argv: list[str] | None) -> int:
         scenario = scenario.with_controller(controller_kind(args.controller))
     gains = gains_by_name(args.gains)
     out = output_dir(args.out or Path("runs") / scenario.name)
-    steps = int(round(args.duration / args.dt)) + 1
+    steps = round(args.duration / args.dt) + 1
     bar = tqdm(total=steps, unit="step", disable=args.quiet, desc=scenario.name, file=sys.stderr)
     done = [0]
 
