@@ -22,13 +22,6 @@ from vehicle_sim.model import (
 STATE_DIM = 6
 
 
-def eta_dot(state: FloatArray) -> FloatArray:
-    """η̇ = J(ψ)ν, eq. (1) (written out as (3)-(5)); shape (N, 3)."""
-    psi, u, v, r = state[:, 2], state[:, 3], state[:, 4], state[:, 5]
-    c, s = np.cos(psi), np.sin(psi)
-    return np.stack((u * c - v * s, u * s + v * c, r), axis=1)
-
-
 def generalised_force(
     model: VesselModel,
     nu: FloatArray,
@@ -59,11 +52,16 @@ class Dynamics:
         self._inertia_inv_t = np.linalg.inv(inertia).T
 
     def derivative(self, t_s: float, state: FloatArray, tau: FloatArray) -> FloatArray:
-        nu = state[:, 3:]
-        nu_dot = (
-            generalised_force(self.model, nu, tau, t_s, self.perturbations) @ self._inertia_inv_t
-        )
-        return np.concatenate((eta_dot(state), nu_dot), axis=1)
+        """ẋ = [J(ψ)ν, M⁻¹(τ + τ_w − C(ν)ν − D(ν)ν − g(ν))], eqs. (1)-(2), shape (N, 6)."""
+        out = np.empty_like(state)
+        psi, u, v = state[:, 2], state[:, 3], state[:, 4]
+        c, s = np.cos(psi), np.sin(psi)
+        out[:, 0] = u * c - v * s  # (3)
+        out[:, 1] = u * s + v * c  # (4)
+        out[:, 2] = state[:, 5]  # (5)
+        force = generalised_force(self.model, state[:, 3:], tau, t_s, self.perturbations)
+        np.matmul(force, self._inertia_inv_t, out=out[:, 3:])
+        return out
 
     def nu_dot(self, t_s: float, state: FloatArray, tau: FloatArray) -> FloatArray:
         """ν̇ alone (N, 3): the body accelerations at (t, x, τ)."""

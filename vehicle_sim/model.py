@@ -8,6 +8,7 @@ Pure maths: no I/O.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -144,9 +145,10 @@ def unmodelled_dynamics(nu: FloatArray) -> FloatArray:
     """g(ν) of Section V, shape (N, 3)."""
     u, v, r = nu[..., 0], nu[..., 1], nu[..., 2]
     g = np.empty_like(nu)
-    g[..., 0] = 0.0122 * u * v + 0.0142 * v * v
-    g[..., 1] = 0.09 * v * v * r
-    g[..., 2] = 0.0257 * u * r + 0.0193 * r * r * v
+    vv = v * v
+    g[..., 0] = (0.0122 * u + 0.0142 * v) * v
+    g[..., 1] = 0.09 * vv * r
+    g[..., 2] = (0.0257 * u + 0.0193 * r * v) * r
     return g
 
 
@@ -154,11 +156,11 @@ def environmental_disturbance(t_s: float) -> FloatArray:
     """τ_w(t) of Section V, shape (3,): the same for every vessel."""
     return np.array(
         [
-            -3.0 * np.cos(0.5 * t_s) * np.cos(t_s)
-            + 0.3 * np.sin(0.3 * t_s) * np.cos(0.8 * t_s)
+            -3.0 * math.cos(0.5 * t_s) * math.cos(t_s)
+            + 0.3 * math.sin(0.3 * t_s) * math.cos(0.8 * t_s)
             - 3.0,
-            0.1 * np.cos(0.1 * t_s),
-            0.6 * np.sin(t_s) * np.cos(0.2 * t_s),
+            0.1 * math.cos(0.1 * t_s),
+            0.6 * math.sin(t_s) * math.cos(0.2 * t_s),
         ]
     )
 
