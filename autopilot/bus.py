@@ -1,0 +1,172 @@
+"""The inter-vessel bus over Zenoh: the only module that opens Zenoh sessions.
+
+Each autopilot publishes its own position (never its velocity) under
+`fleet/<id>/position` as 24 bytes, little-endian `<Qdd`: time_usec of the
+simulator step it belongs to, north_m, east_m. It declares the liveliness token
+`fleet/<id>/alive`, which vanishes when the process dies (or, if it freezes,
+after the lease). A follower subscribes to its leader's key and token only.
+
+Default topology: peer mode, multicast scouting off, each vessel listening on
+tcp/127.0.0.1:(ZENOH_PORT_BASE + index) and connecting to every other vessel,
+so nothing needs to be started by hand. With `connect` set to a router's
+endpoint (and `listen` empty) the same code talks through `asv-router`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import struct
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import zenoh
+
+from vehicle_sim.errors import ConfigError
+
+log = logging.getLogger("asv-autopilot.bus")
+ZENOH_PORT_BASE = 7447
+POSITION = struct.Struct("<Qdd")
+HISTORY = 512  # leader samples kept, by time_usec
+
+
+def position_key(vessel_id: int) -> str:
+    return f"fleet/{vessel_id}/position"
+
+
+def alive_key(vessel_id: int) -> str:
+    return f"fleet/{vessel_id}/alive"
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    mode: str = "peer"  # "peer", or "client" of a router
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    lease_ms: int = 1000  # how soon a frozen peer is declared gone
+
+
+@dataclass(frozen=True)
+class LeaderSample:
+    time_usec: int
+    north_m: float
+    east_m: float
+    received_monotonic_s: float
+
+
+def _config(cfg: BusConfig) -> zenoh.Config:
+    if cfg.mode not in ("peer", "client", "router"):
+        raise ConfigError(f"zenoh mode must be peer, client or router, got {cfg.mode!r}")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(cfg.mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
+    conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
+    conf.insert_json5("transport/link/tx/lease", str(cfg.lease_ms))
+    return conf
+
+
+def open_session(cfg: BusConfig) -> zenoh.Session:
+    try:
+        return zenoh.open(_config(cfg))
+    except zenoh.ZError as exc:
+        raise ConfigError(
+            f"cannot open the Zenoh session ({cfg.listen or cfg.connect}): {exc}"
+        ) from None
+
+
+class FleetBus:
+    def __init__(self, vessel_id: int, leader_id: int | None, cfg: BusConfig) -> None:
+        self.vessel_id = vessel_id
+        self.leader_id = leader_id
+        self.rejected = 0
+        self._samples: OrderedDict[int, LeaderSample] = OrderedDict()
+        self._latest: LeaderSample | None = None
+        self._leader_alive = False
+        self._cond = threading.Condition()
+        self.session = open_session(cfg)
+        self._publisher = self.session.declare_publisher(position_key(vessel_id))
+        self._token = self.session.liveliness().declare_token(alive_key(vessel_id))
+        self._subscribers = []
+        if leader_id is not None:
+            self._subscribers.append(
+                self.session.declare_subscriber(position_key(leader_id), self._on_position)
+            )
+            self._subscribers.append(
+                self.session.liveliness().declare_subscriber(
+                    alive_key(leader_id), self._on_alive, history=True
+                )
+            )
+
+    def _on_position(self, sample: zenoh.Sample) -> None:
+        data = sample.payload.to_bytes()
+        if len(data) != POSITION.size:
+            self.rejected += 1
+            return
+        t, north, east = POSITION.unpack(data)
+        if not (math.isfinite(north) and math.isfinite(east)):
+            self.rejected += 1
+            return
+        s = LeaderSample(t, north, east, time.monotonic())
+        with self._cond:
+            self._samples[t] = s
+            while len(self._samples) > HISTORY:
+                self._samples.popitem(last=False)
+            self._latest = s
+            self._cond.notify_all()
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        alive = sample.kind == zenoh.SampleKind.PUT
+        with self._cond:
+            self._leader_alive = alive
+            if not alive:
+                self._samples.clear()
+            self._cond.notify_all()
+        log.info("leader %s %s", self.leader_id, "alive" if alive else "gone")
+
+    @property
+    def leader_alive(self) -> bool:
+        return self._leader_alive
+
+    @property
+    def latest(self) -> LeaderSample | None:
+        return self._latest
+
+    def forget_leader_history(self) -> None:
+        """Drop samples (a simulator restart makes their time stamps meaningless)."""
+        with self._cond:
+            self._samples.clear()
+            self._latest = None
+
+    def leader_sample(self, time_usec: int, wait_s: float) -> LeaderSample | None:
+        """The leader's position at exactly `time_usec`, waiting up to wait_s while it is alive."""
+        deadline = time.monotonic() + wait_s
+        with self._cond:
+            while True:
+                s = self._samples.get(time_usec)
+                if s is not None:
+                    return s
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or not self._leader_alive:
+                    return None
+                self._cond.wait(remaining)
+
+    def publish_position(self, time_usec: int, north_m: float, east_m: float) -> None:
+        self._publisher.put(POSITION.pack(time_usec, north_m, east_m))
+
+    def close(self) -> None:
+        with contextlib.suppress(zenoh.ZError):
+            self.session.close()
+
+
+def run_router(listen: tuple[str, ...], stop: threading.Event) -> None:
+    """A Zenoh router (no zenohd on PyPI/Debian: a router-mode session routes the same)."""
+    session = open_session(BusConfig(mode="router", listen=listen))
+    try:
+        stop.wait()
+    finally:
+        session.close()

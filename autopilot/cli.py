@@ -1,0 +1,111 @@
+"""`asv-autopilot --id N`: the autopilot process of one vessel."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+
+from autopilot.bus import ZENOH_PORT_BASE, BusConfig, FleetBus
+from autopilot.gains import PRESETS, gains_by_name
+from autopilot.link import SimulatorLink
+from autopilot.vessel import AutopilotConfig, VesselAutopilot
+from vehicle_sim.cli_common import port_number, positive_float, run_main
+from vehicle_sim.errors import ConfigError
+from vehicle_sim.scenario import ControllerKind, controller_kind, load_scenario
+from vehicle_sim.sitl_protocol import SIM_PORT_BASE
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="asv-autopilot", description="Autopilot of one vessel.")
+    p.add_argument("--id", type=int, required=True, help="vessel id (= MAVLink system id)")
+    p.add_argument("--scenario", default="paper-line", help="shipped scenario name or TOML path")
+    p.add_argument("--gains", default="default", choices=sorted(PRESETS))
+    p.add_argument("--controller", choices=[k.value for k in ControllerKind])
+    p.add_argument("--dt", type=positive_float, default=0.01, help="control step s (0.01)")
+    p.add_argument("--host", default="127.0.0.1", help="simulator address (127.0.0.1)")
+    p.add_argument("--sim-port-base", type=port_number, default=SIM_PORT_BASE)
+    p.add_argument("--realtime", action="store_true", help="simulator in real-time mode")
+    p.add_argument(
+        "--leader-timeout", type=positive_float, default=1.0, help="failsafe after s (1)"
+    )
+    p.add_argument("--zenoh-mode", default="peer", choices=["peer", "client"])
+    p.add_argument("--zenoh-port-base", type=port_number, default=ZENOH_PORT_BASE)
+    p.add_argument(
+        "--zenoh-listen",
+        action="append",
+        help="Zenoh endpoint to listen on (default tcp/127.0.0.1:zenoh-port-base+index; "
+        "'none' for no listener)",
+    )
+    p.add_argument(
+        "--zenoh-connect",
+        action="append",
+        help="Zenoh endpoint to connect to (default every other vessel's listener)",
+    )
+    return p
+
+
+def _main(argv: list[str] | None) -> int:
+    args = parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    scenario = load_scenario(args.scenario)
+    if args.controller:
+        scenario = scenario.with_controller(controller_kind(args.controller))
+    if args.id not in scenario.index:
+        raise ConfigError(f"vessel {args.id} is not in scenario {scenario.name}")
+    index = scenario.index[args.id]
+    spec = scenario.vessel(args.id)
+
+    def endpoint(i: int) -> str:
+        return f"tcp/127.0.0.1:{args.zenoh_port_base + i}"
+
+    listen = args.zenoh_listen or [endpoint(index)]
+    listen = [e for e in listen if e != "none"]
+    connect = args.zenoh_connect or [
+        endpoint(i) for i in range(len(scenario.vessels)) if i != index
+    ]
+    bus = FleetBus(args.id, spec.leader, BusConfig(args.zenoh_mode, tuple(listen), tuple(connect)))
+    link = SimulatorLink(
+        args.host, args.sim_port_base + index, args.id, scenario.limits, not args.realtime
+    )
+    config = AutopilotConfig(
+        dt_s=args.dt, lockstep=not args.realtime, leader_timeout_s=args.leader_timeout
+    )
+    autopilot = VesselAutopilot(scenario, args.id, gains_by_name(args.gains), config, link, bus)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    logging.getLogger("asv-autopilot").info(
+        "vessel %d (%s) up: simulator %s:%d, zenoh listen %s",
+        args.id,
+        f"follower of {spec.leader}" if spec.leader is not None else "leader",
+        args.host,
+        args.sim_port_base + index,
+        listen,
+    )
+    try:
+        autopilot.run(stop.is_set)
+    finally:
+        link.close()
+        bus.close()
+        logging.getLogger("asv-autopilot").info(
+            "vessel %d down after %d steps: %d resets, %d failsafes, %d stale measurements, "
+            "link rejected %s",
+            args.id,
+            autopilot.steps,
+            autopilot.resets,
+            autopilot.failsafes,
+            autopilot.stale_measurements,
+            link.stats.rejected,
+        )
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_main("asv-autopilot", lambda: _main(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

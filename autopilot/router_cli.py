@@ -1,0 +1,38 @@
+"""`asv-router`: a Zenoh router for vessels on several hosts (zenohd is not on PyPI)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+
+from autopilot.bus import ZENOH_PORT_BASE, run_router
+from vehicle_sim.cli_common import run_main
+
+
+def _main(argv: list[str] | None) -> int:
+    p = argparse.ArgumentParser(prog="asv-router", description="Zenoh router for the fleet bus.")
+    p.add_argument(
+        "--listen",
+        action="append",
+        help=f"endpoint (default tcp/127.0.0.1:{ZENOH_PORT_BASE - 1})",
+    )
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    listen = tuple(args.listen or [f"tcp/127.0.0.1:{ZENOH_PORT_BASE - 1}"])
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    print(f"READY {' '.join(listen)}", flush=True)
+    run_router(listen, stop)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_main("asv-router", lambda: _main(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

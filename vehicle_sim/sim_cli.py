@@ -1,0 +1,100 @@
+"""`asv-sim`: the SITL simulator process (one for every vessel of a scenario)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+from pathlib import Path
+
+from vehicle_sim.cli_common import output_dir, port_number, positive_float, run_main
+from vehicle_sim.run_output import write_trajectories_csv
+from vehicle_sim.scenario import load_scenario
+from vehicle_sim.sim_link import SimLink
+from vehicle_sim.simulator import ClockConfig, Simulator
+from vehicle_sim.sitl_protocol import SIM_PORT_BASE
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="asv-sim", description="SITL simulator for a formation.")
+    p.add_argument("--scenario", default="paper-line", help="shipped scenario name or TOML path")
+    p.add_argument("--duration", type=positive_float, default=100.0, help="simulated s (100)")
+    p.add_argument("--dt", type=positive_float, default=0.01, help="step s (0.01)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (127.0.0.1)")
+    p.add_argument(
+        "--port-base",
+        type=port_number,
+        default=SIM_PORT_BASE,
+        help=f"vessel i of the scenario on port-base + i ({SIM_PORT_BASE})",
+    )
+    p.add_argument(
+        "--realtime", action="store_true", help="follow the wall clock (default lockstep)"
+    )
+    p.add_argument("--speed", type=positive_float, default=1.0, help="real-time speed-up (1)")
+    p.add_argument(
+        "--autopilot-timeout",
+        type=positive_float,
+        default=1.0,
+        help="s without actuator frames before a vessel gets zero thrust (1)",
+    )
+    p.add_argument(
+        "--connect-timeout", type=positive_float, default=30.0, help="s to wait for autopilots (30)"
+    )
+    p.add_argument("--out", type=Path, default=Path("runs/sim"), help="directory for outputs")
+    return p
+
+
+def _main(argv: list[str] | None) -> int:
+    args = parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    scenario = load_scenario(args.scenario)
+    out = output_dir(args.out)
+    clock = ClockConfig(
+        dt_s=args.dt,
+        duration_s=args.duration,
+        lockstep=not args.realtime,
+        speed=args.speed,
+        autopilot_timeout_s=args.autopilot_timeout,
+        connect_timeout_s=args.connect_timeout,
+    )
+    ids = [v.id for v in scenario.vessels]
+    link = SimLink(args.host, args.port_base, ids, scenario.limits)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    print(f"READY {' '.join(map(str, link.ports))}", flush=True)
+    sim = Simulator(scenario, clock, link)
+    try:
+        sim.wait_for_autopilots()
+        result = sim.run(lambda k, total: print(f"PROGRESS {k} {total}", flush=True))
+    except KeyboardInterrupt:
+        result = sim.result
+    finally:
+        link.close()
+    write_trajectories_csv(out / "trajectories.csv", result.t_s, ids, result.states, result.tau)
+    status = {
+        "steps": len(result.t_s),
+        "planned_steps": sim.steps,
+        "wall_s": result.wall_s,
+        "real_time_factor": result.real_time_factor,
+        "lockstep": clock.lockstep,
+        "autopilot_timeouts": {str(k): v for k, v in result.timeouts.items()},
+        "late_frames": {str(k): v for k, v in result.late_frames.items()},
+        "links": {
+            str(vid): {"received": s.received, "rejected": s.rejected}
+            for vid, s in zip(ids, link.stats, strict=True)
+        },
+    }
+    (out / "sim_status.json").write_text(json.dumps(status, indent=2) + "\n", encoding="utf-8")
+    print(
+        f"DONE {len(result.t_s)} steps, real-time factor {result.real_time_factor:.1f}", flush=True
+    )
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_main("asv-sim", lambda: _main(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,147 @@
+"""The simulator's link module: one MAVLink 2 UDP socket per vessel on 127.0.0.1.
+
+Vessel i of the scenario is served on port_base + i. The autopilot's address is
+learned from its first valid packet (HEARTBEAT or actuator controls) and
+updated whenever a valid packet comes from elsewhere (a restarted autopilot).
+Every datagram is validated: not MAVLink, wrong system id, unexpected type,
+non-finite or out-of-range values are counted and logged once per reason.
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+import select
+import socket
+from dataclasses import dataclass
+
+from vehicle_sim.errors import ConfigError
+from vehicle_sim.model import ActuatorLimits
+from vehicle_sim.sitl_protocol import (
+    SIM_COMPONENT_ID,
+    SIM_SYSTEM_ID,
+    ActuatorFrame,
+    LinkStats,
+    ProtocolError,
+    StateFrame,
+    decode_actuators,
+    encode_state,
+    mavlink,
+    new_codec,
+)
+
+log = logging.getLogger("asv-sim.link")
+MAX_DATAGRAM = 2048
+
+
+@dataclass(frozen=True)
+class Received:
+    index: int  # the vessel's row in the scenario
+    actuators: ActuatorFrame | None  # None for a HEARTBEAT
+
+
+def bind_udp(host: str, port: int, what: str) -> socket.socket:
+    """A non-blocking UDP socket bound to (host, port), or a ConfigError saying why not."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        if exc.errno == errno.EADDRINUSE:
+            raise ConfigError(f"UDP port {host}:{port} for {what} is already in use") from None
+        raise ConfigError(f"cannot bind UDP {host}:{port} for {what}: {exc.strerror}") from None
+    sock.setblocking(False)
+    return sock
+
+
+class SimLink:
+    def __init__(
+        self, host: str, port_base: int, vessel_ids: list[int], limits: ActuatorLimits
+    ) -> None:
+        self.vessel_ids = vessel_ids
+        self.limits = limits
+        self.codec = new_codec(SIM_SYSTEM_ID, SIM_COMPONENT_ID)
+        self.sockets: list[socket.socket] = []
+        try:
+            for i, vid in enumerate(vessel_ids):
+                self.sockets.append(bind_udp(host, port_base + i, f"vessel {vid}"))
+        except ConfigError:
+            self.close()
+            raise
+        self._parsers = [new_codec(SIM_SYSTEM_ID, SIM_COMPONENT_ID) for _ in vessel_ids]
+        self._index_of_fd = {s.fileno(): i for i, s in enumerate(self.sockets)}
+        self.peers: list[tuple[str, int] | None] = [None] * len(vessel_ids)
+        self.stats = [LinkStats() for _ in vessel_ids]
+
+    @property
+    def ports(self) -> list[int]:
+        return [s.getsockname()[1] for s in self.sockets]
+
+    def close(self) -> None:
+        for s in self.sockets:
+            s.close()
+
+    def send_state(self, index: int, frame: StateFrame) -> None:
+        peer = self.peers[index]
+        if peer is None:
+            return
+        try:
+            self.sockets[index].sendto(encode_state(self.codec, frame), peer)
+        except OSError as exc:  # e.g. ECONNREFUSED reported for an earlier datagram
+            log.debug("send to vessel %d failed: %s", self.vessel_ids[index], exc)
+
+    def poll(self, timeout_s: float) -> list[Received]:
+        """Wait up to timeout_s for data, then drain every socket that has some."""
+        try:
+            ready, _, _ = select.select(self.sockets, [], [], max(0.0, timeout_s))
+        except InterruptedError:
+            return []
+        out: list[Received] = []
+        for sock in ready:
+            index = self._index_of_fd[sock.fileno()]
+            while True:
+                try:
+                    data, addr = sock.recvfrom(MAX_DATAGRAM)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError:
+                    break
+                out.extend(self._parse(index, data, addr))
+        return out
+
+    def _reject(self, index: int, reason: str) -> None:
+        if self.stats[index].reject(reason):
+            log.warning("vessel %d link: ignoring %s (logged once)", self.vessel_ids[index], reason)
+
+    def _parse(self, index: int, data: bytes, addr: tuple[str, int]) -> list[Received]:
+        stats = self.stats[index]
+        stats.received += 1
+        try:
+            messages = self._parsers[index].parse_buffer(data) or []
+        except Exception:  # pymavlink raises on some malformed frames even when robust
+            messages = [None]
+        out: list[Received] = []
+        if not messages:
+            self._reject(index, "datagram that is not MAVLink")
+        for msg in messages:
+            if msg is None or isinstance(msg, mavlink.MAVLink_bad_data):
+                self._reject(index, "datagram that is not MAVLink")
+                continue
+            if msg.get_srcSystem() != self.vessel_ids[index]:
+                self._reject(index, "message from an unexpected system id")
+                continue
+            kind = msg.get_type()
+            if kind == "HEARTBEAT":
+                self.peers[index] = addr
+                out.append(Received(index, None))
+            elif kind == "HIL_ACTUATOR_CONTROLS":
+                try:
+                    frame = decode_actuators(msg, self.limits)
+                except ProtocolError as exc:
+                    self._reject(index, str(exc))
+                    continue
+                self.peers[index] = addr
+                out.append(Received(index, frame))
+            else:
+                self._reject(index, f"unexpected message type {kind}")
+        return out

@@ -1,0 +1,178 @@
+"""The SITL simulator: integrates every vessel of a scenario and exchanges one
+MAVLink frame pair per vessel per step with the autopilots (see sitl_protocol).
+
+Clock modes:
+- lockstep: step k+1 is integrated only after every live vessel's controls for
+  step k arrived (deterministic, as fast as the processes allow);
+- real time × speed: steps follow the wall clock; the latest controls apply.
+An autopilot silent for longer than `autopilot_timeout_s` gets zero thrust and
+is no longer waited for, so one dead process never stalls the others; it
+rejoins with its next valid frame. Timeouts are logged and counted.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vehicle_sim.dynamics import STATE_DIM, Dynamics
+from vehicle_sim.inprocess import initial_states
+from vehicle_sim.model import FloatArray
+from vehicle_sim.scenario import Scenario
+from vehicle_sim.sim_link import SimLink
+from vehicle_sim.sitl_protocol import StateFrame, dt_usec
+
+log = logging.getLogger("asv-sim")
+
+
+@dataclass(frozen=True)
+class ClockConfig:
+    dt_s: float = 0.01
+    duration_s: float = 100.0
+    lockstep: bool = True
+    speed: float = 1.0  # real-time mode: simulated seconds per wall second
+    autopilot_timeout_s: float = 1.0
+    connect_timeout_s: float = 30.0
+
+
+@dataclass
+class SimResult:
+    t_s: FloatArray
+    states: FloatArray  # (K, N, 6)
+    tau: FloatArray  # (K, N, 2)
+    wall_s: float = 0.0
+    timeouts: dict[int, int] = field(default_factory=dict)  # vessel id -> silent episodes
+    late_frames: dict[int, int] = field(default_factory=dict)
+
+    @property
+    def real_time_factor(self) -> float:
+        simulated = float(self.t_s[-1]) if len(self.t_s) else 0.0
+        return simulated / self.wall_s if self.wall_s > 0 else 0.0
+
+
+class Simulator:
+    def __init__(
+        self, scenario: Scenario, clock: ClockConfig, link: SimLink, reset_counter: int = 0
+    ) -> None:
+        self.scenario = scenario
+        self.clock = clock
+        self.link = link
+        self.reset_counter = reset_counter
+        self.dynamics = Dynamics(scenario.model, scenario.perturbations)
+        self.ids = [v.id for v in scenario.vessels]
+        self.steps = round(clock.duration_s / clock.dt_s) + 1
+        n = len(self.ids)
+        self.states = np.zeros((self.steps, n, STATE_DIM))
+        self.tau = np.zeros((self.steps, n, 2))
+        self.done = 0  # steps recorded so far
+        self.silent = [False] * n
+        self.rejoining = [False] * n
+        self.result = SimResult(np.zeros(0), self.states[:0], self.tau[:0])
+
+    def wait_for_autopilots(self) -> list[int]:
+        """Wait until every vessel's autopilot said hello (or the connect timeout); the missing."""
+        deadline = time.monotonic() + self.clock.connect_timeout_s
+        while any(p is None for p in self.link.peers) and time.monotonic() < deadline:
+            self.link.poll(min(0.1, deadline - time.monotonic()))
+        missing = [self.ids[i] for i, p in enumerate(self.link.peers) if p is None]
+        for i, p in enumerate(self.link.peers):
+            self.silent[i] = p is None
+        if missing:
+            log.warning("no autopilot for vessel(s) %s: zero thrust until one connects", missing)
+        return missing
+
+    def _mark_silent(self, i: int) -> None:
+        self.silent[i] = True
+        vid = self.ids[i]
+        self.result.timeouts[vid] = self.result.timeouts.get(vid, 0) + 1
+        log.warning(
+            "vessel %d: no actuator frame for %.2f s: zero thrust, no longer waited for",
+            vid,
+            self.clock.autopilot_timeout_s,
+        )
+
+    def _late(self, i: int) -> None:
+        vid = self.ids[i]
+        self.result.late_frames[vid] = self.result.late_frames.get(vid, 0) + 1
+        if self.link.stats[i].reject("actuator frame with a wrong step counter"):
+            log.warning("vessel %d: ignoring actuator frame with a wrong step counter", vid)
+
+    def _exchange_lockstep(self, t_usec: int, tau: FloatArray) -> None:
+        n = len(self.ids)
+        waiting = {i for i in range(n) if (not self.silent[i] or self.rejoining[i])}
+        deadline = time.monotonic() + self.clock.autopilot_timeout_s
+        while waiting:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                break
+            for rec in self.link.poll(remaining):
+                frame = rec.actuators
+                if frame is None:
+                    continue
+                i = rec.index
+                if frame.time_usec != t_usec:
+                    self._late(i)
+                    if self.silent[i]:
+                        self.rejoining[i] = True
+                    continue
+                tau[i] = frame.tau if frame.armed else 0.0
+                if self.silent[i]:
+                    log.info("vessel %d: autopilot back in lockstep", self.ids[i])
+                self.silent[i] = self.rejoining[i] = False
+                waiting.discard(i)
+        for i in waiting:
+            if self.rejoining[i]:
+                self.rejoining[i] = False
+            elif not self.silent[i]:
+                self._mark_silent(i)
+
+    def run(self, progress: Callable[[int, int], None] | None = None) -> SimResult:
+        """Integrate all steps; stops early (results kept) on KeyboardInterrupt."""
+        c = self.clock
+        step_us = dt_usec(c.dt_s)
+        x = initial_states(self.scenario)
+        n = len(self.ids)
+        latest = np.zeros((n, 2))  # real-time mode: last controls received per vessel
+        last_rx = [time.monotonic()] * n
+        start = time.monotonic()
+        chunk = max(1, self.steps // 100)
+        try:
+            for k in range(self.steps):
+                t_usec = k * step_us
+                for i in range(n):
+                    self.link.send_state(i, StateFrame(t_usec, x[i], self.reset_counter))
+                tau = np.zeros((n, 2))
+                if c.lockstep:
+                    self._exchange_lockstep(t_usec, tau)
+                else:
+                    next_wall = start + (k + 1) * c.dt_s / c.speed
+                    while (remaining := next_wall - time.monotonic()) > 0:
+                        for rec in self.link.poll(remaining):
+                            if rec.actuators is not None:
+                                a = rec.actuators
+                                latest[rec.index] = a.tau if a.armed else 0.0
+                                last_rx[rec.index] = time.monotonic()
+                    now = time.monotonic()
+                    for i in range(n):
+                        stale = now - last_rx[i] > c.autopilot_timeout_s
+                        if stale and not self.silent[i]:
+                            self._mark_silent(i)
+                        self.silent[i] = stale
+                        tau[i] = 0.0 if stale else latest[i]
+                self.states[k] = x
+                self.tau[k] = tau
+                self.done = k + 1
+                x = self.dynamics.rk4_step(k * c.dt_s, x, tau, c.dt_s)
+                if progress is not None and (k + 1) % chunk == 0:
+                    progress(k + 1, self.steps)
+        except KeyboardInterrupt:
+            log.warning("interrupted after %d of %d steps", self.done, self.steps)
+        self.result.wall_s = time.monotonic() - start
+        self.result.t_s = np.arange(self.done) * c.dt_s
+        self.result.states = self.states[: self.done]
+        self.result.tau = self.tau[: self.done]
+        return self.result

@@ -1,0 +1,165 @@
+"""The simulator <-> autopilot protocol: standard common.xml MAVLink 2 messages.
+
+Pure encoding and decoding, no I/O (the sockets live in each process's link module).
+
+- Simulator -> autopilot, every step: ODOMETRY from system SIM_SYSTEM_ID with
+  time_usec = k·dt in µs of *simulated* time (the step counter: step k is
+  time_usec / dt_us), frame_id MAV_FRAME_LOCAL_NED (x north m, y east m, z 0),
+  child_frame_id MAV_FRAME_BODY_FRD (vx = u surge, vy = v sway, yawspeed = r),
+  q the yaw quaternion [cos ψ/2, 0, 0, sin ψ/2], reset_counter incremented when
+  the simulator restarts.
+- Autopilot -> simulator, one per state: HIL_ACTUATOR_CONTROLS from system
+  id = vessel id with the time_usec of the state it answers,
+  controls[0] = τ_u / surge_force_max_n, controls[1] = τ_r / yaw_moment_max_nm
+  (both in [−1, 1]; the rest 0), mode with MAV_MODE_FLAG_SAFETY_ARMED (128) when
+  armed (a disarmed vessel gets zero thrust), flags bit 0 = lockstep.
+- Autopilot -> simulator, at 1 Hz: HEARTBEAT (MAV_TYPE_SURFACE_BOAT), which also
+  tells the simulator where the autopilot is.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+
+os.environ.setdefault("MAVLINK20", "1")
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from vehicle_sim.model import ActuatorLimits, FloatArray
+
+SIM_SYSTEM_ID = 250
+SIM_COMPONENT_ID = mavlink.MAV_COMP_ID_SYSTEM_CONTROL
+AUTOPILOT_COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1
+SIM_PORT_BASE = 4560  # vessel at index i of the scenario: SIM_PORT_BASE + i (PX4's 4560 + instance)
+LOCKSTEP_FLAG = 1
+ARMED_FLAG = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+_NAN21 = [math.nan] * 21
+
+
+class ProtocolError(ValueError):
+    """A well-formed MAVLink message whose content cannot be used."""
+
+
+def new_codec(system_id: int, component_id: int) -> mavlink.MAVLink:
+    codec = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+    codec.robust_parsing = True  # bad bytes come back as MAVLink_bad_data, not exceptions
+    return codec
+
+
+def dt_usec(dt_s: float) -> int:
+    return round(dt_s * 1e6)
+
+
+@dataclass(frozen=True)
+class StateFrame:
+    time_usec: int
+    state: FloatArray  # (6,) [x, y, ψ, u, v, r]
+    reset_counter: int
+
+
+@dataclass(frozen=True)
+class ActuatorFrame:
+    time_usec: int
+    tau: FloatArray  # (2,) [τ_u N, τ_r N·m]
+    armed: bool
+
+
+@dataclass
+class LinkStats:
+    """Counts of what a link received and refused, by reason."""
+
+    received: int = 0
+    rejected: dict[str, int] = field(default_factory=dict)
+
+    def reject(self, reason: str) -> bool:
+        """Count one rejection; True the first time this reason is seen (log it once)."""
+        first = reason not in self.rejected
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+        return first
+
+    @property
+    def rejected_total(self) -> int:
+        return sum(self.rejected.values())
+
+
+def encode_state(codec: mavlink.MAVLink, frame: StateFrame) -> bytes:
+    x, y, psi, u, v, r = (float(a) for a in frame.state)
+    half = 0.5 * psi
+    msg = codec.odometry_encode(
+        frame.time_usec,
+        mavlink.MAV_FRAME_LOCAL_NED,
+        mavlink.MAV_FRAME_BODY_FRD,
+        x,
+        y,
+        0.0,
+        [math.cos(half), 0.0, 0.0, math.sin(half)],
+        u,
+        v,
+        0.0,
+        0.0,
+        0.0,
+        r,
+        _NAN21,
+        _NAN21,
+        frame.reset_counter % 256,
+        mavlink.MAV_ESTIMATOR_TYPE_NAIVE,
+        100,
+    )
+    return msg.pack(codec)
+
+
+def _finite(*values: float) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+def decode_state(msg: mavlink.MAVLink_odometry_message) -> StateFrame:
+    q0, q3 = msg.q[0], msg.q[3]
+    if not _finite(msg.x, msg.y, msg.vx, msg.vy, msg.yawspeed, q0, q3) or (q0 == 0 and q3 == 0):
+        raise ProtocolError("non-finite ODOMETRY")
+    psi = 2.0 * math.atan2(q3, q0)
+    return StateFrame(
+        msg.time_usec,
+        np.array([msg.x, msg.y, psi, msg.vx, msg.vy, msg.yawspeed]),
+        msg.reset_counter,
+    )
+
+
+def encode_actuators(
+    codec: mavlink.MAVLink, frame: ActuatorFrame, limits: ActuatorLimits, lockstep: bool
+) -> bytes:
+    controls = [0.0] * 16
+    controls[0] = float(frame.tau[0]) / limits.surge_force_max_n
+    controls[1] = float(frame.tau[1]) / limits.yaw_moment_max_nm
+    msg = codec.hil_actuator_controls_encode(
+        frame.time_usec,
+        controls,
+        ARMED_FLAG if frame.armed else 0,
+        LOCKSTEP_FLAG if lockstep else 0,
+    )
+    return msg.pack(codec)
+
+
+def decode_actuators(
+    msg: mavlink.MAVLink_hil_actuator_controls_message, limits: ActuatorLimits
+) -> ActuatorFrame:
+    c0, c1 = msg.controls[0], msg.controls[1]
+    if not _finite(c0, c1):
+        raise ProtocolError("non-finite actuator controls")
+    if abs(c0) > 1.0 + 1e-6 or abs(c1) > 1.0 + 1e-6:
+        raise ProtocolError("actuator controls outside [-1, 1]")
+    tau = limits.clip(np.array([c0 * limits.surge_force_max_n, c1 * limits.yaw_moment_max_nm]))
+    return ActuatorFrame(msg.time_usec, tau, bool(msg.mode & ARMED_FLAG))
+
+
+def encode_heartbeat(codec: mavlink.MAVLink, armed: bool, custom_mode: int = 0) -> bytes:
+    base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (ARMED_FLAG if armed else 0)
+    msg = codec.heartbeat_encode(
+        mavlink.MAV_TYPE_SURFACE_BOAT,
+        mavlink.MAV_AUTOPILOT_GENERIC,
+        base,
+        custom_mode,
+        mavlink.MAV_STATE_ACTIVE,
+    )
+    return msg.pack(codec)
