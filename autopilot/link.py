@@ -23,6 +23,7 @@ from vehicle_sim.sitl_protocol import (
     decode_state,
     encode_actuators,
     encode_heartbeat,
+    encode_statustext,
     mavlink,
     new_codec,
 )
@@ -54,6 +55,9 @@ class SimulatorLink:
 
     def send_heartbeat(self, armed: bool, custom_mode: int = 0) -> None:
         self._send(encode_heartbeat(self.codec, armed, custom_mode))
+
+    def send_statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_WARNING) -> None:
+        self._send(encode_statustext(self.codec, text, severity))
 
     def send_actuators(self, frame: ActuatorFrame) -> None:
         self._send(encode_actuators(self.codec, frame, self.limits, self.lockstep))

@@ -44,6 +44,7 @@ class Link(Protocol):
     def receive_state(self, timeout_s: float) -> StateFrame | None: ...
     def send_actuators(self, frame: ActuatorFrame) -> None: ...
     def send_heartbeat(self, armed: bool, custom_mode: int = 0) -> None: ...
+    def send_statustext(self, text: str) -> None: ...
 
 
 class Bus(Protocol):
@@ -95,6 +96,9 @@ class VesselAutopilot:
         if mode != self.mode:
             log.warning("vessel %d: %s -> %s (%s)", self.spec.id, self.mode.name, mode.name, why)
             self.mode = mode
+            self.link.send_statustext(f"{mode.name}: {why}")
+            self._last_heartbeat = 0.0
+            self.heartbeat_due()
 
     def _reset(self, why: str) -> None:
         log.warning("vessel %d: controller reset (%s)", self.spec.id, why)
@@ -164,7 +168,3 @@ class VesselAutopilot:
             if frame is None:
                 continue
             self.link.send_actuators(self.on_state(frame))
-
-
-class StopFlag(Protocol):
-    def __call__(self) -> bool: ...

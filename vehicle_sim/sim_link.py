@@ -37,7 +37,7 @@ MAX_DATAGRAM = 2048
 @dataclass(frozen=True)
 class Received:
     index: int  # the vessel's row in the scenario
-    actuators: ActuatorFrame | None  # None for a HEARTBEAT
+    actuators: ActuatorFrame | None  # None for a HEARTBEAT or STATUSTEXT
 
 
 def bind_udp(host: str, port: int, what: str) -> socket.socket:
@@ -72,6 +72,7 @@ class SimLink:
         self._index_of_fd = {s.fileno(): i for i, s in enumerate(self.sockets)}
         self.peers: list[tuple[str, int] | None] = [None] * len(vessel_ids)
         self.stats = [LinkStats() for _ in vessel_ids]
+        self.modes: list[int | None] = [None] * len(vessel_ids)  # custom_mode of the last HEARTBEAT
 
     @property
     def ports(self) -> list[int]:
@@ -133,6 +134,9 @@ class SimLink:
             kind = msg.get_type()
             if kind == "HEARTBEAT":
                 self.peers[index] = addr
+                if msg.custom_mode != self.modes[index]:
+                    self.modes[index] = msg.custom_mode
+                    log.info("vessel %d: mode %d", self.vessel_ids[index], msg.custom_mode)
                 out.append(Received(index, None))
             elif kind == "HIL_ACTUATOR_CONTROLS":
                 try:
@@ -142,6 +146,9 @@ class SimLink:
                     continue
                 self.peers[index] = addr
                 out.append(Received(index, frame))
+            elif kind == "STATUSTEXT":
+                text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
+                log.info("vessel %d says: %s", self.vessel_ids[index], text.rstrip("\x00"))
             else:
                 self._reject(index, f"unexpected message type {kind}")
         return out

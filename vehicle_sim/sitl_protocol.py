@@ -13,8 +13,10 @@ Pure encoding and decoding, no I/O (the sockets live in each process's link modu
   controls[0] = τ_u / surge_force_max_n, controls[1] = τ_r / yaw_moment_max_nm
   (both in [−1, 1]; the rest 0), mode with MAV_MODE_FLAG_SAFETY_ARMED (128) when
   armed (a disarmed vessel gets zero thrust), flags bit 0 = lockstep.
-- Autopilot -> simulator, at 1 Hz: HEARTBEAT (MAV_TYPE_SURFACE_BOAT), which also
-  tells the simulator where the autopilot is.
+- Autopilot -> simulator, at 1 Hz and on every mode change: HEARTBEAT
+  (MAV_TYPE_SURFACE_BOAT, custom_mode = the autopilot's mode), which also tells
+  the simulator where the autopilot is; STATUSTEXT for events (failsafe entered
+  or left, controller reset), which the simulator logs.
 """
 
 from __future__ import annotations
@@ -163,3 +165,7 @@ def encode_heartbeat(codec: mavlink.MAVLink, armed: bool, custom_mode: int = 0) 
         mavlink.MAV_STATE_ACTIVE,
     )
     return msg.pack(codec)
+
+
+def encode_statustext(codec: mavlink.MAVLink, text: str, severity: int) -> bytes:
+    return codec.statustext_encode(severity, text[:50].encode("ascii", "replace")).pack(codec)
