@@ -160,7 +160,7 @@ class VesselAutopilot:
         self.steps += 1
         return ActuatorFrame(t, tau, self.armed)
 
-    def run(self, should_stop: StopFlag) -> None:
+    def run(self, should_stop: Callable[[], bool]) -> None:
         """Serve the simulator until should_stop() is true."""
         while not should_stop():
             self.heartbeat_due()
