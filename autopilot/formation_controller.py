@@ -1,32 +1,62 @@
 """The adaptive NN-DSC leader-follower formation controller, eqs. (19)-(44), and the
 model-based kinetic law (54) that the paper compares it with.
 
-Pure maths, vectorised over F followers: the in-process runner steps every
-follower of a scenario in one call, an autopilot process steps its one vessel
-with F = 1, and both run this code. The controller sees only its own state
-(ψ, ν) and the LOS measurement s = [ρ, λ] of (10): never the leader's velocity.
-Its own states (command filter, ϱ̂, DSC filters, Ŵ, V̂) are continuous-time and
-are advanced by one explicit Euler step per control step.
+Pure maths, for F followers at once: the in-process runner steps every follower
+of a scenario in one call, an autopilot process steps its one vessel with F = 1,
+and both run this code. The controller sees only its own state (ψ, ν) and the
+LOS measurement s = [ρ, λ] of (10): never the leader's velocity. Its own states
+(command filter, ϱ̂, DSC filters, Ŵ, V̂) are continuous-time and are advanced by
+one explicit Euler step per control step. The step is one compiled (numba)
+kernel, a loop over followers, so that F = 1 costs microseconds, not the
+per-call overhead of dozens of small array operations.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
+from numba import njit
 
 from autopilot.gains import FormationGains
-from autopilot.los import wrap_angle
-from vehicle_sim.model import (
-    ActuatorLimits,
-    FloatArray,
-    VesselModel,
-    coriolis_damping_forces,
-    reduce_to_surge_yaw,
-    surge_yaw_inertia,
-)
+from vehicle_sim.model import ActuatorLimits, FloatArray, ModelParams, VesselModel, hull_force
 
 XI_DIM = 8  # ξ = [u, v, r, u_e, r_e, u̇_d, ṙ_d, 1] of (38)
+
+
+class _Gains(NamedTuple):
+    """FormationGains and actuator limits flattened for the kernel."""
+
+    c: float
+    k_s1: float
+    k_s2: float
+    gamma_varrho: float
+    k_varrho: float
+    delta1: float
+    delta2: float
+    gamma1: float
+    gamma2: float
+    gamma3: float
+    k_r: float
+    k_nu1: float
+    k_nu2: float
+    gamma_w: float
+    gamma_v: float
+    k_w: float
+    k_v: float
+    k_h: float
+    pch1: float
+    pch2: float
+    reverse_surge: bool
+    deadband: float
+    tau_u_min: float
+    tau_u_max: float
+    tau_r_max: float
+    m11: float  # M̄ of (6), for (54)
+    m33_bar: float
+    m32_over_m22: float
 
 
 @dataclass(frozen=True)
@@ -54,13 +84,165 @@ class FormationOutput:
     nu_d_dot: FloatArray  # (F, 2) [u̇_d, ṙ_d] of (23), (30), as in ξ and (54)
 
 
-@dataclass(frozen=True)
-class _Virtual:
-    s_e: FloatArray
-    s_d_dot: FloatArray
-    varrho_hat_dot: FloatArray
-    psi_bar: FloatArray
-    u_bar: FloatArray
+@njit(cache=True)
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@njit(cache=True)
+def _virtual(
+    g: _Gains,
+    rho: float,
+    lam: float,
+    s_d: FloatArray,
+    s_c: FloatArray,
+    varrho_hat: FloatArray,
+    psi_ref: float,
+) -> tuple[float, float, float, float, float, float, float, float]:
+    """Kinematic step of one follower: (15), (19)-(22).
+
+    Returns s_e (2), ṡ_d (2), the derivative of ϱ̂ (2), ψ̄ and ū.
+    """
+    se0 = rho - s_d[0]  # (15)
+    se1 = _wrap(lam - s_d[1])
+    sd_dot0 = g.c * (s_c[0] - s_d[0])  # ṡ_d of s_d = c/(s + c)·s_c
+    sd_dot1 = g.c * _wrap(s_c[1] - s_d[1])
+    seb0, seb1 = -se0, -se1 / rho  # s_eᵀB = Bᵀs_e, B = diag(−1, −1/ρ) of (12)
+    y0, y1 = math.tanh(seb0 / g.delta1), math.tanh(seb1 / g.delta2)  # Y1 of (17)
+    # (19): ω̄ = B⁻¹(ṡ_d − k_s s_e) − Y1 ϱ̂, with B⁻¹ = diag(−1, −ρ)
+    w0 = -(sd_dot0 - g.k_s1 * se0) - y0 * varrho_hat[0]
+    w1 = -rho * (sd_dot1 - g.k_s2 * se1) - y1 * varrho_hat[1]
+    # (20): ϱ̂' = Γ_ϱ[Y1 Bᵀ s_e − k_ϱ ϱ̂]
+    vr_dot0 = g.gamma_varrho * (y0 * seb0 - g.k_varrho * varrho_hat[0])
+    vr_dot1 = g.gamma_varrho * (y1 * seb1 - g.k_varrho * varrho_hat[1])
+    # (21), unwrapped against ψ_ref (controller_notes pitfall 2)
+    offset = _wrap(lam + math.atan2(w1, w0) - psi_ref)
+    if g.reverse_surge and abs(offset) > 0.5 * math.pi:
+        offset -= math.copysign(math.pi, offset)  # the other root of (21)-(22): ū < 0
+    if math.hypot(w0, w1) < g.deadband:
+        offset = 0.0
+    psi_bar = psi_ref + offset
+    u_bar = math.cos(psi_bar - lam) * w0 + math.sin(psi_bar - lam) * w1  # (22)
+    return se0, se1, sd_dot0, sd_dot1, vr_dot0, vr_dot1, psi_bar, u_bar
+
+
+@njit(cache=True)
+def _initial_filters(
+    g: _Gains, psi: FloatArray, s: FloatArray, s_c: FloatArray, varrho_hat: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """ψ_d(0) = ψ̄(0), u_d(0) = ū(0), r_d(0) = r̄(0) with s_d(0) = s(0) (pitfall 1)."""
+    n = psi.shape[0]
+    psi_d, u_d, r_d = np.empty(n), np.empty(n), np.empty(n)
+    for f in range(n):
+        v = _virtual(g, s[f, 0], s[f, 1], s[f], s_c[f], varrho_hat[f], psi[f])
+        psi_d[f], u_d[f] = v[6], v[7]
+        r_d[f] = -g.k_r * _wrap(psi[f] - v[6])  # (29) with ψ̇_d(0) = 0
+    return psi_d, u_d, r_d
+
+
+@njit(cache=True)
+def _step(
+    g: _Gains,
+    p: ModelParams,
+    model_based: FloatArray,
+    s_d: FloatArray,
+    varrho_hat: FloatArray,
+    psi_d: FloatArray,
+    u_d: FloatArray,
+    r_d: FloatArray,
+    w_hat: FloatArray,
+    v_hat: FloatArray,
+    psi: FloatArray,
+    nu: FloatArray,
+    s: FloatArray,
+    s_c: FloatArray,
+    dt: float,
+):
+    n, neurons = w_hat.shape[0], w_hat.shape[1]
+    s_d_n, varrho_n = np.empty_like(s_d), np.empty_like(varrho_hat)
+    psi_d_n, u_d_n, r_d_n = np.empty(n), np.empty(n), np.empty(n)
+    w_n, v_n = np.empty_like(w_hat), np.empty_like(v_hat)
+    tau, tau_cmd = np.empty((n, 2)), np.empty((n, 2))
+    s_e, nu_e, nn_out, nu_d_dot = (
+        np.empty((n, 2)),
+        np.empty((n, 2)),
+        np.empty((n, 2)),
+        np.empty((n, 2)),
+    )
+    xi = np.empty(XI_DIM)
+    z, sig, sigp = np.empty(neurons), np.empty(neurons), np.empty(neurons)
+    for f in range(n):
+        se0, se1, sdd0, sdd1, vrd0, vrd1, psi_bar, u_bar = _virtual(
+            g, s[f, 0], s[f, 1], s_d[f], s_c[f], varrho_hat[f], psi_d[f]
+        )
+        psi_d_dot = (psi_bar - psi_d[f]) / g.gamma1  # (23)
+        u_d_dot = (u_bar - u_d[f]) / g.gamma2  # (23)
+        psi_e = _wrap(psi[f] - psi_d[f])  # (24)
+        r_bar = psi_d_dot - g.k_r * psi_e  # (29)
+        r_d_dot = (r_bar - r_d[f]) / g.gamma3  # (30)
+        u, v, r = nu[f, 0], nu[f, 1], nu[f, 2]
+        ue, re = u - u_d[f], r - r_d[f]  # (24), (31): ν̄_e
+        xi[0], xi[1], xi[2], xi[3], xi[4], xi[5], xi[6], xi[7] = (
+            u, v, r, ue, re, u_d_dot, r_d_dot, 1.0
+        )  # fmt: skip
+        # (39): σ̂ = σ(V̂ᵀξ), sigmoid hidden layer; output Ŵᵀσ̂
+        nn0 = nn1 = frob = sz2 = 0.0
+        for j in range(neurons):
+            acc = 0.0
+            for k in range(XI_DIM):
+                acc += v_hat[f, k, j] * xi[k]
+            z[j] = acc
+            sig[j] = 1.0 / (1.0 + math.exp(-acc))
+            sigp[j] = sig[j] * (1.0 - sig[j])  # diagonal of σ̂'
+            nn0 += w_hat[f, j, 0] * sig[j]
+            nn1 += w_hat[f, j, 1] * sig[j]
+            frob += sigp[j] ** 2 * (w_hat[f, j, 0] ** 2 + w_hat[f, j, 1] ** 2)  # ‖Ŵᵀσ̂'‖²_F
+            sz2 += (sigp[j] * acc) ** 2  # ‖σ̂'V̂ᵀξ‖²
+        xi2 = 0.0
+        for k in range(XI_DIM):
+            xi2 += xi[k] * xi[k]
+        # h_i of (41); ‖ξŴᵀσ̂'‖_F is read as ‖ξ‖·‖Ŵᵀσ̂'‖_F (the outer-product norm)
+        h = g.k_h * (xi2 * frob + sz2 + 1.0)
+        if model_based[f]:
+            # (54): τ̄ = M̄[u̇_d, ṙ_d] + C̄ν + D̄ν − k_ν ν̄_e, C̄ν + D̄ν the reduction (6)
+            hf = hull_force(p, u, v, r)
+            c0 = g.m11 * u_d_dot + hf[0] - g.k_nu1 * ue
+            c1 = g.m33_bar * r_d_dot + hf[2] - g.m32_over_m22 * hf[1] - g.k_nu2 * re
+        else:
+            c0 = -nn0 - g.k_nu1 * ue - h * ue  # (41)
+            c1 = -nn1 - g.k_nu2 * re - h * re
+        t0 = min(max(c0, g.tau_u_min), g.tau_u_max)
+        t1 = min(max(c1, -g.tau_r_max), g.tau_r_max)
+        # Pseudo-control hedging: move the references by the acceleration the saturated
+        # actuators cannot deliver, so that ν̄_e and the NN do not wind up.
+        hedge0, hedge1 = (c0 - t0) / g.pch1, (c1 - t1) / g.pch2
+        # (42): Ŵ' = Γ_W[(σ̂ − σ̂'V̂ᵀξ)ν̄_eᵀ − k_W Ŵ], V̂' = Γ_V[ξ ν̄_eᵀŴᵀσ̂' − k_V V̂]
+        for j in range(neurons):
+            a = sig[j] - sigp[j] * z[j]
+            w_n[f, j, 0] = w_hat[f, j, 0] + dt * g.gamma_w * (a * ue - g.k_w * w_hat[f, j, 0])
+            w_n[f, j, 1] = w_hat[f, j, 1] + dt * g.gamma_w * (a * re - g.k_w * w_hat[f, j, 1])
+            we = (w_hat[f, j, 0] * ue + w_hat[f, j, 1] * re) * sigp[j]
+            for k in range(XI_DIM):
+                v_n[f, k, j] = v_hat[f, k, j] + dt * g.gamma_v * (
+                    xi[k] * we - g.k_v * v_hat[f, k, j]
+                )
+        s_d_n[f, 0] = s_d[f, 0] + dt * sdd0
+        s_d_n[f, 1] = s_d[f, 1] + dt * sdd1
+        varrho_n[f, 0] = varrho_hat[f, 0] + dt * vrd0
+        varrho_n[f, 1] = varrho_hat[f, 1] + dt * vrd1
+        psi_d_n[f] = psi_d[f] + dt * psi_d_dot
+        u_d_n[f] = u_d[f] + dt * (u_d_dot - hedge0)
+        r_d_n[f] = r_d[f] + dt * (r_d_dot - hedge1)
+        tau[f, 0], tau[f, 1] = t0, t1
+        tau_cmd[f, 0], tau_cmd[f, 1] = c0, c1
+        s_e[f, 0], s_e[f, 1] = se0, se1
+        nu_e[f, 0], nu_e[f, 1] = ue, re
+        nn_out[f, 0], nn_out[f, 1] = nn0, nn1
+        nu_d_dot[f, 0], nu_d_dot[f, 1] = u_d_dot, r_d_dot
+    return (
+        s_d_n, varrho_n, psi_d_n, u_d_n, r_d_n, w_n, v_n,
+        tau, tau_cmd, s_e, nu_e, nn_out, nu_d_dot,
+    )  # fmt: skip
 
 
 class FormationController:
@@ -81,11 +263,36 @@ class FormationController:
         self.limits = limits
         self.model = model
         self.model_based = np.asarray(model_based, dtype=bool)
-        self._k_s = np.asarray(gains.k_s)
-        self._delta = np.asarray(gains.delta)
-        self._k_nu = np.asarray(gains.k_nu)
-        self._pch_inertia = np.asarray(gains.pch_inertia)
-        self._inertia_bar = surge_yaw_inertia(model)
+        self._g = _Gains(
+            c=gains.command_filter_c,
+            k_s1=gains.k_s[0],
+            k_s2=gains.k_s[1],
+            gamma_varrho=gains.gamma_varrho,
+            k_varrho=gains.k_varrho,
+            delta1=gains.delta[0],
+            delta2=gains.delta[1],
+            gamma1=gains.gamma1_s,
+            gamma2=gains.gamma2_s,
+            gamma3=gains.gamma3_s,
+            k_r=gains.k_r,
+            k_nu1=gains.k_nu[0],
+            k_nu2=gains.k_nu[1],
+            gamma_w=gains.gamma_w,
+            gamma_v=gains.gamma_v,
+            k_w=gains.k_w,
+            k_v=gains.k_v,
+            k_h=gains.k_h,
+            pch1=gains.pch_inertia[0],
+            pch2=gains.pch_inertia[1],
+            reverse_surge=gains.reverse_surge,
+            deadband=gains.omega_deadband_m_s,
+            tau_u_min=limits.surge_force_min_n,
+            tau_u_max=limits.surge_force_max_n,
+            tau_r_max=limits.yaw_moment_max_nm,
+            m11=model.m11,
+            m33_bar=model.m33_bar,
+            m32_over_m22=model.m32 / model.m22,
+        )
 
     @property
     def count(self) -> int:
@@ -111,53 +318,20 @@ class FormationController:
         for f, vessel_id in enumerate(np.asarray(vessel_ids, dtype=int)):
             rng = np.random.default_rng([g.seed, int(vessel_id)])
             v_hat[f] = g.v_init_std * rng.standard_normal((XI_DIM, neurons))
-        s_d = np.array(s, dtype=float)
+        s = np.array(s, dtype=float)
         varrho_hat = np.zeros((n, 2))
-        virtual = self._virtual(s, s_d, s_c, varrho_hat, psi_ref=np.asarray(psi, dtype=float))
-        psi_e = wrap_angle(psi - virtual.psi_bar)
+        psi_d, u_d, r_d = _initial_filters(
+            self._g, np.asarray(psi, dtype=float), s, np.asarray(s_c, dtype=float), varrho_hat
+        )
         return FormationState(
-            s_d=s_d,
+            s_d=s,
             varrho_hat=varrho_hat,
-            psi_d=virtual.psi_bar,
-            u_d=virtual.u_bar,
-            r_d=-g.k_r * psi_e,
+            psi_d=psi_d,
+            u_d=u_d,
+            r_d=r_d,
             w_hat=np.zeros((n, neurons, 2)),
             v_hat=v_hat,
         )
-
-    def _virtual(
-        self,
-        s: FloatArray,
-        s_d: FloatArray,
-        s_c: FloatArray,
-        varrho_hat: FloatArray,
-        psi_ref: FloatArray,
-    ) -> _Virtual:
-        """Kinematic step: (15), (19)-(22)."""
-        g = self.gains
-        s_e = s - s_d  # (15)
-        s_e[:, 1] = wrap_angle(s_e[:, 1])
-        command_gap = s_c - s_d
-        command_gap[:, 1] = wrap_angle(command_gap[:, 1])
-        s_d_dot = g.command_filter_c * command_gap  # ṡ_d of s_d = c/(s + c)·s_c
-        rho = s[:, 0]
-        se_b = np.stack((-s_e[:, 0], -s_e[:, 1] / rho), axis=1)  # s_eᵀB = Bᵀs_e (B diagonal)
-        y1 = np.tanh(se_b / self._delta)  # diagonal of Y1 in (17)
-        a = s_d_dot - self._k_s * s_e
-        # (19): ω̄ = B⁻¹(ṡ_d − k_s s_e) − Y1 ϱ̂, with B⁻¹ = diag(−1, −ρ)
-        omega_bar = np.stack((-a[:, 0], -rho * a[:, 1]), axis=1) - y1 * varrho_hat
-        varrho_hat_dot = g.gamma_varrho * (y1 * se_b - g.k_varrho * varrho_hat)  # (20)
-        lam = s[:, 1]
-        # (21), unwrapped against ψ_ref (pitfall 2)
-        offset = wrap_angle(lam + np.arctan2(omega_bar[:, 1], omega_bar[:, 0]) - psi_ref)
-        if g.reverse_surge:
-            offset = offset - np.pi * np.sign(offset) * (np.abs(offset) > 0.5 * np.pi)
-        speed = np.hypot(omega_bar[:, 0], omega_bar[:, 1])
-        offset = np.where(speed < g.omega_deadband_m_s, 0.0, offset)
-        psi_bar = psi_ref + offset
-        a_bar = psi_bar - lam
-        u_bar = np.cos(a_bar) * omega_bar[:, 0] + np.sin(a_bar) * omega_bar[:, 1]  # (22)
-        return _Virtual(s_e, s_d_dot, varrho_hat_dot, psi_bar, u_bar)
 
     def step(
         self,
@@ -169,73 +343,21 @@ class FormationController:
         dt_s: float,
     ) -> tuple[FormationState, FormationOutput]:
         """One control step from own yaw ψ (F,), own ν (F, 3) and measured s (F, 2)."""
-        g = self.gains
-        vir = self._virtual(s, state.s_d, s_c, state.varrho_hat, state.psi_d)
-        psi_d_dot = (vir.psi_bar - state.psi_d) / g.gamma1_s  # (23)
-        u_d_dot = (vir.u_bar - state.u_d) / g.gamma2_s  # (23)
-        psi_e = wrap_angle(psi - state.psi_d)  # (24)
-        r_bar = psi_d_dot - g.k_r * psi_e  # (29)
-        r_d_dot = (r_bar - state.r_d) / g.gamma3_s  # (30)
-        nu_e = np.stack((nu[:, 0] - state.u_d, nu[:, 2] - state.r_d), axis=1)  # (24), (31)
-        nu_d_dot = np.stack((u_d_dot, r_d_dot), axis=1)
-
-        # (39): σ̂ = σ(V̂ᵀξ), ξ of (38)
-        xi = np.concatenate((nu, nu_e, nu_d_dot, np.ones((nu.shape[0], 1))), axis=1)
-        z = np.einsum("fkl,fk->fl", state.v_hat, xi)
-        sigma = 1.0 / (1.0 + np.exp(-z))
-        sigma_prime = sigma * (1.0 - sigma)  # diagonal of σ̂'
-        nn_output = np.einsum("flj,fl->fj", state.w_hat, sigma)
-        # h_i of (41); ‖ξŴᵀσ̂'‖_F is read as ‖ξ‖·‖Ŵᵀσ̂'‖_F (the outer-product norm)
-        w_sigma_prime = state.w_hat * sigma_prime[:, :, None]
-        sigma_prime_z = sigma_prime * z
-        h = (
-            g.k_h
-            * (
-                np.einsum("fk,fk->f", xi, xi)
-                * np.einsum("flj,flj->f", w_sigma_prime, w_sigma_prime)
-                + np.einsum("fl,fl->f", sigma_prime_z, sigma_prime_z)
-                + 1.0
-            )[:, None]
-            * nu_e
+        out = _step(
+            self._g,
+            self.model.params,
+            self.model_based,
+            state.s_d,
+            state.varrho_hat,
+            state.psi_d,
+            state.u_d,
+            state.r_d,
+            state.w_hat,
+            state.v_hat,
+            np.ascontiguousarray(psi, dtype=float),
+            np.ascontiguousarray(nu, dtype=float),
+            np.ascontiguousarray(s, dtype=float),
+            np.ascontiguousarray(s_c, dtype=float),
+            float(dt_s),
         )
-        tau_nn = -nn_output - self._k_nu * nu_e - h  # (41)
-        if self.model_based.any():
-            # (54): τ̄ = M̄[u̇_d, ṙ_d] + C̄ν + D̄ν − k_ν ν̄_e with the exact model
-            tau_mb = (
-                self._inertia_bar * nu_d_dot
-                + reduce_to_surge_yaw(self.model, coriolis_damping_forces(self.model, nu))
-                - self._k_nu * nu_e
-            )
-            tau_command = np.where(self.model_based[:, None], tau_mb, tau_nn)
-        else:
-            tau_command = tau_nn
-        tau = self.limits.clip(tau_command)
-        # Pseudo-control hedging: move the references by the acceleration the
-        # saturated actuators cannot deliver, so ν̄_e and the NN do not wind up.
-        hedge = (tau_command - tau) / self._pch_inertia
-
-        # (42)
-        w_dot = g.gamma_w * (
-            np.einsum("fl,fj->flj", sigma - sigma_prime_z, nu_e) - g.k_w * state.w_hat
-        )
-        we = np.einsum("flj,fj->fl", state.w_hat, nu_e) * sigma_prime  # ν̄_eᵀŴᵀσ̂'
-        v_dot = g.gamma_v * (np.einsum("fk,fl->fkl", xi, we) - g.k_v * state.v_hat)
-
-        new_state = FormationState(
-            s_d=state.s_d + dt_s * vir.s_d_dot,
-            varrho_hat=state.varrho_hat + dt_s * vir.varrho_hat_dot,
-            psi_d=state.psi_d + dt_s * psi_d_dot,
-            u_d=state.u_d + dt_s * (u_d_dot - hedge[:, 0]),
-            r_d=state.r_d + dt_s * (r_d_dot - hedge[:, 1]),
-            w_hat=state.w_hat + dt_s * w_dot,
-            v_hat=state.v_hat + dt_s * v_dot,
-        )
-        output = FormationOutput(
-            tau=tau,
-            tau_command=tau_command,
-            s_e=vir.s_e,
-            nu_e=nu_e,
-            nn_output=nn_output,
-            nu_d_dot=nu_d_dot,
-        )
-        return new_state, output
+        return FormationState(*out[:7]), FormationOutput(*out[7:])

@@ -31,7 +31,7 @@ def trajectories(record: RunRecord, path: Path) -> Path:
     rows = _rows(record)
     for v in record.scenario.vessels:
         xy = record.states[:, rows[v.id], :2]
-        style = "r-" if not v.is_follower else "-"
+        style = "k-" if not v.is_follower else "-"
         label = f"{'L' if not v.is_follower else 'F'}{v.id}"
         (line,) = ax.plot(xy[:, 1], xy[:, 0], style, lw=1.2, label=label)
         for k in np.linspace(0, len(xy) - 1, 6).astype(int):
@@ -94,7 +94,7 @@ def _state_plot(record: RunRecord, column: int, ylabel: str, title: str, path: P
         y = record.states[:, rows[v.id], column]
         if column == 2:
             y = np.unwrap(y)
-        style = {"color": "r", "lw": 1.6} if not v.is_follower else {"lw": 0.9}
+        style = {"color": "k", "lw": 1.6} if not v.is_follower else {"lw": 0.9}
         ax.plot(record.t_s, y, label=f"{'L' if not v.is_follower else 'F'}{v.id}", **style)
     ax.set_xlabel("t (s)")
     ax.set_ylabel(ylabel)

@@ -9,13 +9,41 @@ Pure maths: no I/O.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from functools import cached_property
+from typing import NamedTuple
 
 import numpy as np
+from numba import njit
 
 from vehicle_sim.errors import ConfigError
 
 FloatArray = np.ndarray
+
+
+class ModelParams(NamedTuple):
+    """The numbers of a VesselModel, in a form the compiled kernels take."""
+
+    m11: float
+    m22: float
+    m23: float
+    m32: float
+    m33: float
+    d11_0: float
+    d11_abs_u: float
+    d11_uu: float
+    d22_0: float
+    d22_abs_v: float
+    d22_abs_r: float
+    d23_0: float
+    d23_abs_v: float
+    d23_abs_r: float
+    d32_0: float
+    d32_abs_v: float
+    d32_abs_r: float
+    d33_0: float
+    d33_abs_v: float
+    d33_abs_r: float
 
 
 @dataclass(frozen=True)
@@ -49,6 +77,11 @@ class VesselModel:
     d33_0: float
     d33_abs_v: float
     d33_abs_r: float
+
+    @cached_property
+    def params(self) -> ModelParams:
+        values = (float(getattr(self, f.name)) for f in fields(self) if f.name != "name")
+        return ModelParams(*values)
 
     @property
     def m33_bar(self) -> float:
@@ -116,53 +149,93 @@ class ActuatorLimits:
         return out
 
 
+# The force terms are scalar functions compiled by numba, called per vessel from the
+# compiled integrator (vehicle_sim.dynamics) and controller (autopilot.formation_controller),
+# and through the array functions below from plain Python: one implementation of each term.
+
+
+@njit(cache=True)
+def damping_terms(p: ModelParams, u: float, v: float, r: float) -> tuple[float, ...]:
+    """(d11, d22, d23, d32, d33) of D(ν)."""
+    au, av, ar = abs(u), abs(v), abs(r)
+    return (
+        p.d11_0 + p.d11_abs_u * au + p.d11_uu * u * u,
+        p.d22_0 + p.d22_abs_v * av + p.d22_abs_r * ar,
+        p.d23_0 + p.d23_abs_v * av + p.d23_abs_r * ar,
+        p.d32_0 + p.d32_abs_v * av + p.d32_abs_r * ar,
+        p.d33_0 + p.d33_abs_v * av + p.d33_abs_r * ar,
+    )
+
+
+@njit(cache=True)
+def hull_force(p: ModelParams, u: float, v: float, r: float) -> tuple[float, float, float]:
+    """C(ν)ν + D(ν)ν of (2) for one vessel."""
+    d11, d22, d23, d32, d33 = damping_terms(p, u, v, r)
+    c13 = -p.m22 * v - p.m23 * r  # c31 = −c13
+    c23 = p.m11 * u  # c32 = −c23
+    return (
+        c13 * r + d11 * u,
+        c23 * r + d22 * v + d23 * r,
+        -c13 * u - c23 * v + d32 * v + d33 * r,
+    )
+
+
+@njit(cache=True)
+def unmodelled_force(u: float, v: float, r: float) -> tuple[float, float, float]:
+    """g(ν) of Section V for one vessel."""
+    return (
+        (0.0122 * u + 0.0142 * v) * v,
+        0.09 * v * v * r,
+        (0.0257 * u + 0.0193 * r * v) * r,
+    )
+
+
+@njit(cache=True)
+def disturbance_force(t_s: float) -> tuple[float, float, float]:
+    """τ_w(t) of Section V: the same for every vessel."""
+    return (
+        -3.0 * math.cos(0.5 * t_s) * math.cos(t_s)
+        + 0.3 * math.sin(0.3 * t_s) * math.cos(0.8 * t_s)
+        - 3.0,
+        0.1 * math.cos(0.1 * t_s),
+        0.6 * math.sin(t_s) * math.cos(0.2 * t_s),
+    )
+
+
+@njit(cache=True)
+def _per_vessel(kind: int, p: ModelParams, nu: FloatArray) -> FloatArray:
+    out = np.empty((nu.shape[0], 5 if kind == 0 else 3))
+    for i in range(nu.shape[0]):
+        u, v, r = nu[i, 0], nu[i, 1], nu[i, 2]
+        if kind == 0:
+            d = damping_terms(p, u, v, r)
+            for j in range(5):
+                out[i, j] = d[j]
+        else:
+            f = hull_force(p, u, v, r) if kind == 1 else unmodelled_force(u, v, r)
+            out[i, 0], out[i, 1], out[i, 2] = f
+    return out
+
+
 def damping(model: VesselModel, nu: FloatArray) -> tuple[FloatArray, ...]:
-    """(d11, d22, d23, d32, d33) of D(ν), each of shape (N,)."""
-    u, v, r = nu[..., 0], nu[..., 1], nu[..., 2]
-    au, av, ar = np.abs(u), np.abs(v), np.abs(r)
-    d11 = model.d11_0 + model.d11_abs_u * au + model.d11_uu * u * u
-    d22 = model.d22_0 + model.d22_abs_v * av + model.d22_abs_r * ar
-    d23 = model.d23_0 + model.d23_abs_v * av + model.d23_abs_r * ar
-    d32 = model.d32_0 + model.d32_abs_v * av + model.d32_abs_r * ar
-    d33 = model.d33_0 + model.d33_abs_v * av + model.d33_abs_r * ar
-    return d11, d22, d23, d32, d33
+    """(d11, d22, d23, d32, d33) of D(ν), each of shape (N,), for ν of shape (N, 3)."""
+    d = _per_vessel(0, model.params, np.ascontiguousarray(nu, dtype=float))
+    return tuple(d[:, j] for j in range(5))
 
 
 def coriolis_damping_forces(model: VesselModel, nu: FloatArray) -> FloatArray:
     """C(ν)ν + D(ν)ν of (2), shape (N, 3)."""
-    u, v, r = nu[..., 0], nu[..., 1], nu[..., 2]
-    d11, d22, d23, d32, d33 = damping(model, nu)
-    c13 = -model.m22 * v - model.m23 * r  # c31 = −c13
-    c23 = model.m11 * u  # c32 = −c23
-    out = np.empty_like(nu)
-    out[..., 0] = c13 * r + d11 * u
-    out[..., 1] = c23 * r + d22 * v + d23 * r
-    out[..., 2] = -c13 * u - c23 * v + d32 * v + d33 * r
-    return out
+    return _per_vessel(1, model.params, np.ascontiguousarray(nu, dtype=float))
 
 
 def unmodelled_dynamics(nu: FloatArray) -> FloatArray:
     """g(ν) of Section V, shape (N, 3)."""
-    u, v, r = nu[..., 0], nu[..., 1], nu[..., 2]
-    g = np.empty_like(nu)
-    vv = v * v
-    g[..., 0] = (0.0122 * u + 0.0142 * v) * v
-    g[..., 1] = 0.09 * vv * r
-    g[..., 2] = (0.0257 * u + 0.0193 * r * v) * r
-    return g
+    return _per_vessel(2, DO_PAN.params, np.ascontiguousarray(nu, dtype=float))
 
 
 def environmental_disturbance(t_s: float) -> FloatArray:
-    """τ_w(t) of Section V, shape (3,): the same for every vessel."""
-    return np.array(
-        [
-            -3.0 * math.cos(0.5 * t_s) * math.cos(t_s)
-            + 0.3 * math.sin(0.3 * t_s) * math.cos(0.8 * t_s)
-            - 3.0,
-            0.1 * math.cos(0.1 * t_s),
-            0.6 * math.sin(t_s) * math.cos(0.2 * t_s),
-        ]
-    )
+    """τ_w(t) of Section V, shape (3,)."""
+    return np.array(disturbance_force(t_s))
 
 
 def reduce_to_surge_yaw(model: VesselModel, force: FloatArray) -> FloatArray:

@@ -1,0 +1,12 @@
+"""Shared pytest configuration: the `e2e` marker and the SITL process-stack fixture."""
+
+from __future__ import annotations
+
+from sitl_helpers import sitl_stack  # noqa: F401  (the fixture, for every test module)
+
+
+def pytest_configure(config):
+    config.addinivalue_line(
+        "markers",
+        "e2e: end-to-end SITL tests with real processes, UDP sockets and Zenoh sessions",
+    )
