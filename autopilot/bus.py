@@ -6,6 +6,11 @@ simulator step it belongs to, north_m, east_m. It declares the liveliness token
 `fleet/<id>/alive`, which vanishes when the process dies (or, if it freezes,
 after the lease). A follower subscribes to its leader's key and token only.
 
+Before its first step every autopilot publishes "hello" samples (time_usec
+HELLO_TIME_USEC), and a follower announces itself to the simulator only once one
+of its leader's samples came through: Zenoh propagates declarations
+asynchronously, and a sample published before the route exists is lost.
+
 Default topology: peer mode, multicast scouting off, each vessel listening on
 tcp/127.0.0.1:(ZENOH_PORT_BASE + index) and connecting to every other vessel,
 so nothing needs to be started by hand. With `connect` set to a router's
@@ -32,6 +37,7 @@ log = logging.getLogger("asv-autopilot.bus")
 ZENOH_PORT_BASE = 7447
 POSITION = struct.Struct("<Qdd")
 HISTORY = 512  # leader samples kept, by time_usec
+HELLO_TIME_USEC = 2**64 - 1  # time stamp of the samples sent before the first step
 
 
 def position_key(vessel_id: int) -> str:
@@ -80,6 +86,14 @@ def open_session(cfg: BusConfig) -> zenoh.Session:
 
 
 class FleetBus:
+    """Zenoh publisher of this vessel's position and subscriber of its leader's.
+
+    Samples wait in ring buffers inside Zenoh and are read by the caller's thread
+    (no Python callback threads, no locks): a follower's control step drains them.
+    """
+
+    POLL_S = 0.0001  # sleep between polls while waiting for a sample
+
     def __init__(self, vessel_id: int, leader_id: int | None, cfg: BusConfig) -> None:
         self.vessel_id = vessel_id
         self.leader_id = leader_id
@@ -87,23 +101,34 @@ class FleetBus:
         self._samples: OrderedDict[int, LeaderSample] = OrderedDict()
         self._latest: LeaderSample | None = None
         self._leader_alive = False
-        self._cond = threading.Condition()
+        self.leader_heard = False  # a sample came through: the route from the leader is up
         self.session = open_session(cfg)
         self._publisher = self.session.declare_publisher(position_key(vessel_id))
         self._token = self.session.liveliness().declare_token(alive_key(vessel_id))
-        self._subscribers = []
+        self._positions = None
+        self._alive = None
         if leader_id is not None:
-            self._subscribers.append(
-                self.session.declare_subscriber(position_key(leader_id), self._on_position)
+            self._positions = self.session.declare_subscriber(
+                position_key(leader_id), zenoh.handlers.RingChannel(HISTORY)
             )
-            self._subscribers.append(
-                self.session.liveliness().declare_subscriber(
-                    alive_key(leader_id), self._on_alive, history=True
-                )
+            self._alive = self.session.liveliness().declare_subscriber(
+                alive_key(leader_id), zenoh.handlers.RingChannel(64), history=True
             )
 
-    def _on_position(self, sample: zenoh.Sample) -> None:
-        data = sample.payload.to_bytes()
+    def _drain(self) -> None:
+        if self._alive is not None:
+            while (event := self._alive.try_recv()) is not None:
+                alive = event.kind == zenoh.SampleKind.PUT
+                if alive != self._leader_alive:
+                    log.info("leader %s %s", self.leader_id, "alive" if alive else "gone")
+                self._leader_alive = alive
+                if not alive:
+                    self._samples.clear()
+        if self._positions is not None:
+            while (sample := self._positions.try_recv()) is not None:
+                self._on_position(sample.payload.to_bytes())
+
+    def _on_position(self, data: bytes) -> None:
         if len(data) != POSITION.size:
             self.rejected += 1
             return
@@ -111,52 +136,53 @@ class FleetBus:
         if not (math.isfinite(north) and math.isfinite(east)):
             self.rejected += 1
             return
+        self.leader_heard = True
+        if t == HELLO_TIME_USEC:
+            return
         s = LeaderSample(t, north, east, time.monotonic())
-        with self._cond:
-            self._samples[t] = s
-            while len(self._samples) > HISTORY:
-                self._samples.popitem(last=False)
-            self._latest = s
-            self._cond.notify_all()
-
-    def _on_alive(self, sample: zenoh.Sample) -> None:
-        alive = sample.kind == zenoh.SampleKind.PUT
-        with self._cond:
-            self._leader_alive = alive
-            if not alive:
-                self._samples.clear()
-            self._cond.notify_all()
-        log.info("leader %s %s", self.leader_id, "alive" if alive else "gone")
+        self._samples[t] = s
+        while len(self._samples) > HISTORY:
+            self._samples.popitem(last=False)
+        self._latest = s
 
     @property
     def leader_alive(self) -> bool:
+        self._drain()
         return self._leader_alive
 
     @property
     def latest(self) -> LeaderSample | None:
+        self._drain()
         return self._latest
 
     def forget_leader_history(self) -> None:
         """Drop samples (a simulator restart makes their time stamps meaningless)."""
-        with self._cond:
-            self._samples.clear()
-            self._latest = None
+        self._drain()
+        self._samples.clear()
+        self._latest = None
 
     def leader_sample(self, time_usec: int, wait_s: float) -> LeaderSample | None:
         """The leader's position at exactly `time_usec`, waiting up to wait_s while it is alive."""
         deadline = time.monotonic() + wait_s
-        with self._cond:
-            while True:
-                s = self._samples.get(time_usec)
-                if s is not None:
-                    return s
-                remaining = deadline - time.monotonic()
-                if remaining <= 0 or not self._leader_alive:
-                    return None
-                self._cond.wait(remaining)
+        while True:
+            self._drain()
+            s = self._samples.get(time_usec)
+            if s is not None:
+                return s
+            if not self._leader_alive or time.monotonic() >= deadline:
+                return None
+            time.sleep(self.POLL_S)
 
     def publish_position(self, time_usec: int, north_m: float, east_m: float) -> None:
         self._publisher.put(POSITION.pack(time_usec, north_m, east_m))
+
+    def publish_hello(self, north_m: float, east_m: float) -> None:
+        """A sample before the first step, so that followers know their route is up."""
+        self.publish_position(HELLO_TIME_USEC, north_m, east_m)
+
+    def poll_leader_heard(self) -> bool:
+        self._drain()
+        return self.leader_heard
 
     def close(self) -> None:
         with contextlib.suppress(zenoh.ZError):

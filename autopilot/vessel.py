@@ -55,6 +55,8 @@ class Bus(Protocol):
     def latest(self) -> LeaderSample | None: ...
     def leader_sample(self, time_usec: int, wait_s: float) -> LeaderSample | None: ...
     def publish_position(self, time_usec: int, north_m: float, east_m: float) -> None: ...
+    def publish_hello(self, north_m: float, east_m: float) -> None: ...
+    def poll_leader_heard(self) -> bool: ...
     def forget_leader_history(self) -> None: ...
 
 
@@ -162,10 +164,20 @@ class VesselAutopilot:
         return ActuatorFrame(t, tau, self.armed)
 
     def run(self, should_stop: Callable[[], bool]) -> None:
-        """Serve the simulator until should_stop() is true."""
+        """Serve the simulator until should_stop() is true.
+
+        Until the first state arrives it publishes hello samples, and a follower
+        sends no HEARTBEAT (so the simulator does not start) before its leader's
+        samples reach it.
+        """
+        started = False
         while not should_stop():
-            self.heartbeat_due()
-            frame = self.link.receive_state(timeout_s=self.config.heartbeat_period_s / 2)
+            if not started:
+                self.bus.publish_hello(self.spec.north_m, self.spec.east_m)
+            if started or not self.spec.is_follower or self.bus.poll_leader_heard():
+                self.heartbeat_due()
+            frame = self.link.receive_state(timeout_s=0.1 if not started else 0.5)
             if frame is None:
                 continue
+            started = True
             self.link.send_actuators(self.on_state(frame))
