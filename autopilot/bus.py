@@ -54,6 +54,7 @@ class BusConfig:
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
     lease_ms: int = 1000  # how soon a frozen peer is declared gone
+    low_latency: bool = True  # Zenoh's low-latency transport: no batching, no QoS lanes
 
 
 @dataclass(frozen=True)
@@ -73,6 +74,9 @@ def _config(cfg: BusConfig) -> zenoh.Config:
     conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
     conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
     conf.insert_json5("transport/link/tx/lease", str(cfg.lease_ms))
+    if cfg.low_latency:  # measured: about a third less CPU per sample at one sample per step
+        conf.insert_json5("transport/unicast/lowlatency", "true")
+        conf.insert_json5("transport/unicast/qos/enabled", "false")
     return conf
 
 

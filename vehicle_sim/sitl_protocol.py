@@ -151,7 +151,11 @@ def decode_actuators(
         raise ProtocolError("non-finite actuator controls")
     if abs(c0) > 1.0 + 1e-6 or abs(c1) > 1.0 + 1e-6:
         raise ProtocolError("actuator controls outside [-1, 1]")
-    tau = limits.clip(np.array([c0 * limits.surge_force_max_n, c1 * limits.yaw_moment_max_nm]))
+    surge = min(
+        max(c0 * limits.surge_force_max_n, limits.surge_force_min_n), limits.surge_force_max_n
+    )
+    yaw = min(max(c1, -1.0), 1.0) * limits.yaw_moment_max_nm
+    tau = np.array([surge, yaw])
     return ActuatorFrame(msg.time_usec, tau, bool(msg.mode & ARMED_FLAG))
 
 
