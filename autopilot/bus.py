@@ -96,7 +96,7 @@ class FleetBus:
     (no Python callback threads, no locks): a follower's control step drains them.
     """
 
-    POLL_S = 0.0001  # sleep between polls while waiting for a sample
+    POLL_S = (0.00005, 0.002)  # first and longest sleep between polls while waiting
 
     def __init__(self, vessel_id: int, leader_id: int | None, cfg: BusConfig) -> None:
         self.vessel_id = vessel_id
@@ -168,6 +168,7 @@ class FleetBus:
     def leader_sample(self, time_usec: int, wait_s: float) -> LeaderSample | None:
         """The leader's position at exactly `time_usec`, waiting up to wait_s while it is alive."""
         deadline = time.monotonic() + wait_s
+        pause, longest = self.POLL_S
         while True:
             self._drain()
             s = self._samples.get(time_usec)
@@ -175,7 +176,8 @@ class FleetBus:
                 return s
             if not self._leader_alive or time.monotonic() >= deadline:
                 return None
-            time.sleep(self.POLL_S)
+            time.sleep(pause)
+            pause = min(2.0 * pause, longest)
 
     def publish_position(self, time_usec: int, north_m: float, east_m: float) -> None:
         self._publisher.put(POSITION.pack(time_usec, north_m, east_m))
