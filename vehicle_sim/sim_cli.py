@@ -9,6 +9,8 @@ import signal
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from vehicle_sim.cli_common import output_dir, port_number, positive_float, run_main
 from vehicle_sim.run_output import write_trajectories_csv
 from vehicle_sim.scenario import load_scenario
@@ -46,6 +48,10 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def _percentile(values: list[float], q: float) -> float | None:
+    return float(np.percentile(values, q)) if values else None
+
+
 def _main(argv: list[str] | None) -> int:
     args = parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
@@ -80,6 +86,8 @@ def _main(argv: list[str] | None) -> int:
         "lockstep": clock.lockstep,
         "autopilot_timeouts": {str(k): v for k, v in result.timeouts.items()},
         "late_frames": {str(k): v for k, v in result.late_frames.items()},
+        "step_latency_us_p50": _percentile(result.step_latency_us, 50),
+        "step_latency_us_p99": _percentile(result.step_latency_us, 99),
         "links": {
             str(vid): {"received": s.received, "rejected": s.rejected}
             for vid, s in zip(ids, link.stats, strict=True)

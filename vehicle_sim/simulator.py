@@ -47,6 +47,8 @@ class SimResult:
     wall_s: float = 0.0
     timeouts: dict[int, int] = field(default_factory=dict)  # vessel id -> silent episodes
     late_frames: dict[int, int] = field(default_factory=dict)
+    # lockstep: wall µs from a vessel's state leaving the simulator to its controls arriving
+    step_latency_us: list[float] = field(default_factory=list)
 
     @property
     def real_time_factor(self) -> float:
@@ -101,7 +103,7 @@ class Simulator:
         if self.link.stats[i].reject("actuator frame with a wrong step counter"):
             log.warning("vessel %d: ignoring actuator frame with a wrong step counter", vid)
 
-    def _exchange_lockstep(self, t_usec: int, tau: FloatArray) -> None:
+    def _exchange_lockstep(self, t_usec: int, tau: FloatArray, sent_s: list[float]) -> None:
         n = len(self.ids)
         waiting = {i for i in range(n) if (not self.silent[i] or self.rejoining[i])}
         deadline = time.monotonic() + self.clock.autopilot_timeout_s
@@ -120,6 +122,7 @@ class Simulator:
                         self.rejoining[i] = True
                     continue
                 tau[i] = frame.tau if frame.armed else 0.0
+                self.result.step_latency_us.append(1e6 * (time.perf_counter() - sent_s[i]))
                 if self.silent[i]:
                     log.info("vessel %d: autopilot back in lockstep", self.ids[i])
                 self.silent[i] = self.rejoining[i] = False
@@ -143,11 +146,13 @@ class Simulator:
         try:
             for k in range(self.steps):
                 t_usec = k * step_us
+                sent_s = []
                 for i in range(n):
                     self.link.send_state(i, StateFrame(t_usec, x[i], self.reset_counter))
+                    sent_s.append(time.perf_counter())
                 tau = np.zeros((n, 2))
                 if c.lockstep:
-                    self._exchange_lockstep(t_usec, tau)
+                    self._exchange_lockstep(t_usec, tau, sent_s)
                 else:
                     next_wall = start + (k + 1) * c.dt_s / c.speed
                     while (remaining := next_wall - time.monotonic()) > 0:
