@@ -141,13 +141,12 @@ class FleetBus:
             self.rejected += 1
             return
         self.leader_heard = True
-        if t == HELLO_TIME_USEC:
-            return
         s = LeaderSample(t, north, east, time.monotonic())
-        self._samples[t] = s
-        while len(self._samples) > HISTORY:
-            self._samples.popitem(last=False)
-        self._latest = s
+        self._latest = s  # a hello too: the leader's position before the first step
+        if t != HELLO_TIME_USEC:
+            self._samples[t] = s
+            while len(self._samples) > HISTORY:
+                self._samples.popitem(last=False)
 
     @property
     def leader_alive(self) -> bool:

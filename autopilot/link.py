@@ -67,35 +67,47 @@ class SimulatorLink:
             log.warning("simulator link: ignoring %s (logged once)", reason)
 
     def receive_state(self, timeout_s: float) -> StateFrame | None:
-        """The next valid state from the simulator, or None after timeout_s."""
+        """The next valid state from the simulator, or None after timeout_s.
+
+        In real-time mode, states that queued up while this autopilot was busy are
+        skipped: it answers the newest one, as a real autopilot drops stale frames.
+        """
         self.sock.settimeout(timeout_s)
+        state = None
         while True:
             try:
                 data = self.sock.recv(2048)
             except (TimeoutError, BlockingIOError):
-                return None
+                return state
             except OSError as exc:
                 log.debug("receive failed: %s", exc)
-                return None
-            self.stats.received += 1
-            try:
-                messages = self._parser.parse_buffer(data) or []
-            except Exception:  # pymavlink raises on some malformed frames even when robust
-                messages = []
-            if not messages:
-                self._reject("datagram that is not MAVLink")
-            state = None
-            for msg in messages:
-                if isinstance(msg, mavlink.MAVLink_bad_data):
-                    self._reject("datagram that is not MAVLink")
-                elif msg.get_srcSystem() != SIM_SYSTEM_ID:
-                    self._reject("message from an unexpected system id")
-                elif msg.get_type() != "ODOMETRY":
-                    self._reject(f"unexpected message type {msg.get_type()}")
-                else:
-                    try:
-                        state = decode_state(msg)
-                    except ProtocolError as exc:
-                        self._reject(str(exc))
-            if state is not None:
                 return state
+            newest = self._decode(data)
+            if newest is not None:
+                if self.lockstep:
+                    return newest
+                state = newest
+                self.sock.settimeout(0.0)  # drain what is queued, keep the newest
+
+    def _decode(self, data: bytes) -> StateFrame | None:
+        self.stats.received += 1
+        try:
+            messages = self._parser.parse_buffer(data) or []
+        except Exception:  # pymavlink raises on some malformed frames even when robust
+            messages = []
+        if not messages:
+            self._reject("datagram that is not MAVLink")
+        state = None
+        for msg in messages:
+            if isinstance(msg, mavlink.MAVLink_bad_data):
+                self._reject("datagram that is not MAVLink")
+            elif msg.get_srcSystem() != SIM_SYSTEM_ID:
+                self._reject("message from an unexpected system id")
+            elif msg.get_type() != "ODOMETRY":
+                self._reject(f"unexpected message type {msg.get_type()}")
+            else:
+                try:
+                    state = decode_state(msg)
+                except ProtocolError as exc:
+                    self._reject(str(exc))
+        return state
