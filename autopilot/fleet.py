@@ -19,7 +19,7 @@ import numpy as np
 from autopilot.formation_controller import FormationController, FormationOutput, FormationState
 from autopilot.gains import FormationGains, LeaderGains
 from autopilot.leader import LeaderAutopilot, LeaderOutput, LeaderState, PathGeometry
-from autopilot.los import los_measurement
+from autopilot.los import los_measurement, wrap_angle
 from vehicle_sim.model import FloatArray
 from vehicle_sim.scenario import ControllerKind, Scenario, VesselSpec
 
@@ -57,6 +57,10 @@ class FleetControl:
             model_based=np.array(
                 [v.controller is ControllerKind.MODEL_BASED for v in self.followers], dtype=bool
             ),
+            observer=np.array(
+                [v.controller is ControllerKind.NN_DSC_OBSERVER for v in self.followers],
+                dtype=bool,
+            ),
         )
         lg = leader_gains or LeaderGains()
         self.leader_autopilots = [
@@ -78,8 +82,18 @@ class FleetControl:
         self.formation_state = None
         self.leader_states = [a.initial_state(1) for a in self.leader_autopilots]
 
-    def step(self, own: FloatArray, leader_ne: FloatArray, dt_s: float) -> FleetStep:
-        """Commands for step k from own states (N, 6) and the followers' leader positions (F, 2)."""
+    def step(
+        self,
+        own: FloatArray,
+        leader_ne: FloatArray,
+        dt_s: float,
+        s_noise: FloatArray | None = None,
+    ) -> FleetStep:
+        """Commands for step k from own states (N, 6) and the followers' leader positions (F, 2).
+
+        `s_noise` (F, 2), if given, is added to the LOS measurement [ρ m, λ rad]: the
+        in-process runner's measurement-noise model.
+        """
         tau = np.zeros((len(self.vessels), 2))
         out: FormationOutput | None = None
         s = np.zeros((0, 2))
@@ -87,6 +101,9 @@ class FleetControl:
         if self.followers:
             f_own = own[self.follower_rows]
             s = los_measurement(f_own[:, :2], leader_ne)  # (8)-(10)
+            if s_noise is not None:
+                s = s + s_noise
+                s[:, 1] = wrap_angle(s[:, 1])
             psi, nu = f_own[:, 2], f_own[:, 3:]
             if self.formation_state is None:
                 ids = np.array([v.id for v in self.followers])

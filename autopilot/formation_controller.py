@@ -5,10 +5,25 @@ Pure maths, for F followers at once: the in-process runner steps every follower
 of a scenario in one call, an autopilot process steps its one vessel with F = 1,
 and both run this code. The controller sees only its own state (ψ, ν) and the
 LOS measurement s = [ρ, λ] of (10): never the leader's velocity. Its own states
-(command filter, ϱ̂, DSC filters, Ŵ, V̂) are continuous-time and are advanced by
-one explicit Euler step per control step. The step is one compiled (numba)
-kernel, a loop over followers, so that F = 1 costs microseconds, not the
-per-call overhead of dozens of small array operations.
+(command filter, ϱ̂, DSC filters, Ŵ, V̂, and the observer's ŝ, Δ̂_L) are continuous-time
+and are advanced by one explicit Euler step per control step.
+
+Beyond the paper, a follower may replace the robust term −Y1 ϱ̂ of (19) by an
+estimate of the leader's part of Δ_i from an extended-state observer (ESO) on (12)
+(README, "Beyond the paper: nn-dsc-observer"). With Δ = Δ_v + Δ_L split as in (13),
+Δ_v = v_i[−sin(ψ_i − λ), cos(ψ_i − λ)] the follower's own sway (own state) and Δ_L
+the leader's motion (unknown):
+
+    (O1) ŝ' = B(ω + Δ_v + Δ̂_L) + L1 (s − ŝ)   ω of (12), B = diag(−1, −1/ρ), measured s
+    (O2) Δ̂_L' = L2 B⁻¹ (s − ŝ)
+    (O3) Δ̂ = Δ_v + Δ̂_L                         the estimate of Δ of (12)-(13)
+    (O4) ω̄ = B̂⁻¹(ṡ_d − k_s ŝ_e) − Δ̂_L          in place of (19); ŝ_e = ŝ − s_d, B̂ = B(ρ̂)
+
+with λ − λ̂ wrapped to [−π, π). ψ̄ and ū follow from ω̄ by (21)-(22) with λ̂ for λ,
+and ϱ̂ of (20) is not adapted (it stays at ϱ̂(0) = 0).
+
+The step is one compiled (numba) kernel, a loop over followers, so that F = 1
+costs microseconds, not the per-call overhead of dozens of small array operations.
 """
 
 from __future__ import annotations
@@ -51,6 +66,10 @@ class _Gains(NamedTuple):
     pch2: float
     reverse_surge: bool
     deadband: float
+    l1_1: float  # L1 of (O1), 1/s
+    l1_2: float
+    l2_1: float  # L2 of (O2), 1/s²
+    l2_2: float
     tau_u_min: float
     tau_u_max: float
     tau_r_max: float
@@ -70,6 +89,8 @@ class FormationState:
     r_d: FloatArray  # (F,) r_d of (30)
     w_hat: FloatArray  # (F, l, 2) Ŵ of (39)/(42)
     v_hat: FloatArray  # (F, 8, l) V̂ of (39)/(42)
+    s_hat: FloatArray  # (F, 2) ŝ = [ρ̂, λ̂] of (O1), λ̂ wrapped (observer followers only)
+    delta_l_hat: FloatArray  # (F, 2) Δ̂_L of (O2), m/s (observer followers only)
 
 
 @dataclass(frozen=True)
@@ -82,6 +103,7 @@ class FormationOutput:
     nu_e: FloatArray  # (F, 2) ν̄_e = [u_e, r_e]
     nn_output: FloatArray  # (F, 2) Ŵᵀσ(V̂ᵀξ), the NN's estimate of f_i of (38)
     nu_d_dot: FloatArray  # (F, 2) [u̇_d, ṙ_d] of (23), (30), as in ξ and (54)
+    delta_hat: FloatArray  # (F, 2) Δ̂ of (O3) at this step (0 for the robust law (19))
 
 
 @njit(cache=True)
@@ -97,24 +119,33 @@ def _virtual(
     s_d: FloatArray,
     s_c: FloatArray,
     varrho_hat: FloatArray,
+    observer: bool,
+    delta_l_hat: FloatArray,
     psi_ref: float,
 ) -> tuple[float, float, float, float, float, float, float, float]:
-    """Kinematic step of one follower: (15), (19)-(22).
+    """Kinematic step of one follower: (15), (19)-(22), or (O4) in place of (19)-(20).
 
+    [ρ, λ] is the measured s for (19) and the observer's ŝ for (O4).
     Returns s_e (2), ṡ_d (2), the derivative of ϱ̂ (2), ψ̄ and ū.
     """
     se0 = rho - s_d[0]  # (15)
     se1 = _wrap(lam - s_d[1])
     sd_dot0 = g.c * (s_c[0] - s_d[0])  # ṡ_d of s_d = c/(s + c)·s_c
     sd_dot1 = g.c * _wrap(s_c[1] - s_d[1])
-    seb0, seb1 = -se0, -se1 / rho  # s_eᵀB = Bᵀs_e, B = diag(−1, −1/ρ) of (12)
-    y0, y1 = math.tanh(seb0 / g.delta1), math.tanh(seb1 / g.delta2)  # Y1 of (17)
-    # (19): ω̄ = B⁻¹(ṡ_d − k_s s_e) − Y1 ϱ̂, with B⁻¹ = diag(−1, −ρ)
-    w0 = -(sd_dot0 - g.k_s1 * se0) - y0 * varrho_hat[0]
-    w1 = -rho * (sd_dot1 - g.k_s2 * se1) - y1 * varrho_hat[1]
-    # (20): ϱ̂' = Γ_ϱ[Y1 Bᵀ s_e − k_ϱ ϱ̂]
-    vr_dot0 = g.gamma_varrho * (y0 * seb0 - g.k_varrho * varrho_hat[0])
-    vr_dot1 = g.gamma_varrho * (y1 * seb1 - g.k_varrho * varrho_hat[1])
+    if observer:
+        # (O4): ω̄ = B̂⁻¹(ṡ_d − k_s ŝ_e) − Δ̂_L, B̂⁻¹ = diag(−1, −ρ̂); ϱ̂ stays at ϱ̂(0) = 0
+        w0 = -(sd_dot0 - g.k_s1 * se0) - delta_l_hat[0]
+        w1 = -rho * (sd_dot1 - g.k_s2 * se1) - delta_l_hat[1]
+        vr_dot0 = vr_dot1 = 0.0
+    else:
+        seb0, seb1 = -se0, -se1 / rho  # s_eᵀB = Bᵀs_e, B = diag(−1, −1/ρ) of (12)
+        y0, y1 = math.tanh(seb0 / g.delta1), math.tanh(seb1 / g.delta2)  # Y1 of (17)
+        # (19): ω̄ = B⁻¹(ṡ_d − k_s s_e) − Y1 ϱ̂, with B⁻¹ = diag(−1, −ρ)
+        w0 = -(sd_dot0 - g.k_s1 * se0) - y0 * varrho_hat[0]
+        w1 = -rho * (sd_dot1 - g.k_s2 * se1) - y1 * varrho_hat[1]
+        # (20): ϱ̂' = Γ_ϱ[Y1 Bᵀ s_e − k_ϱ ϱ̂]
+        vr_dot0 = g.gamma_varrho * (y0 * seb0 - g.k_varrho * varrho_hat[0])
+        vr_dot1 = g.gamma_varrho * (y1 * seb1 - g.k_varrho * varrho_hat[1])
     # (21), unwrapped against ψ_ref (controller_notes pitfall 2)
     offset = _wrap(lam + math.atan2(w1, w0) - psi_ref)
     if g.reverse_surge and abs(offset) > 0.5 * math.pi:
@@ -127,14 +158,49 @@ def _virtual(
 
 
 @njit(cache=True)
+def _eso(
+    g: _Gains,
+    rho: float,
+    lam: float,
+    psi: float,
+    u: float,
+    v: float,
+    s_hat: FloatArray,
+    delta_l_hat: FloatArray,
+) -> tuple[float, float, float, float, float, float]:
+    """The observer of one follower from own ψ, u, v and the measured s = [ρ, λ].
+
+    Returns the derivatives of ŝ (O1) and Δ̂_L (O2), and Δ̂ of (O3).
+    """
+    c, sn = math.cos(psi - lam), math.sin(psi - lam)
+    om0, om1 = u * c, u * sn  # ω of (12), u signed: it holds when ū < 0 too
+    dv0, dv1 = -v * sn, v * c  # Δ_v, the own-sway bracket of (13)
+    e0 = rho - s_hat[0]
+    e1 = _wrap(lam - s_hat[1])
+    # (O1) with B = diag(−1, −1/ρ); (O2) with B⁻¹ = diag(−1, −ρ)
+    sh_dot0 = -(om0 + dv0 + delta_l_hat[0]) + g.l1_1 * e0
+    sh_dot1 = -(om1 + dv1 + delta_l_hat[1]) / rho + g.l1_2 * e1
+    dl_dot0, dl_dot1 = -g.l2_1 * e0, -g.l2_2 * rho * e1
+    return sh_dot0, sh_dot1, dl_dot0, dl_dot1, dv0 + delta_l_hat[0], dv1 + delta_l_hat[1]
+
+
+@njit(cache=True)
 def _initial_filters(
-    g: _Gains, psi: FloatArray, s: FloatArray, s_c: FloatArray, varrho_hat: FloatArray
+    g: _Gains,
+    psi: FloatArray,
+    s: FloatArray,
+    s_c: FloatArray,
+    varrho_hat: FloatArray,
+    observer: FloatArray,
+    delta_l_hat: FloatArray,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """ψ_d(0) = ψ̄(0), u_d(0) = ū(0), r_d(0) = r̄(0) with s_d(0) = s(0) (pitfall 1)."""
     n = psi.shape[0]
     psi_d, u_d, r_d = np.empty(n), np.empty(n), np.empty(n)
     for f in range(n):
-        v = _virtual(g, s[f, 0], s[f, 1], s[f], s_c[f], varrho_hat[f], psi[f])
+        v = _virtual(
+            g, s[f, 0], s[f, 1], s[f], s_c[f], varrho_hat[f], observer[f], delta_l_hat[f], psi[f]
+        )
         psi_d[f], u_d[f] = v[6], v[7]
         r_d[f] = -g.k_r * _wrap(psi[f] - v[6])  # (29) with ψ̇_d(0) = 0
     return psi_d, u_d, r_d
@@ -145,6 +211,7 @@ def _step(
     g: _Gains,
     p: ModelParams,
     model_based: FloatArray,
+    observer: FloatArray,
     s_d: FloatArray,
     varrho_hat: FloatArray,
     psi_d: FloatArray,
@@ -152,6 +219,8 @@ def _step(
     r_d: FloatArray,
     w_hat: FloatArray,
     v_hat: FloatArray,
+    s_hat: FloatArray,
+    delta_l_hat: FloatArray,
     psi: FloatArray,
     nu: FloatArray,
     s: FloatArray,
@@ -160,6 +229,8 @@ def _step(
 ):
     n, neurons = w_hat.shape[0], w_hat.shape[1]
     s_d_n, varrho_n = np.empty_like(s_d), np.empty_like(varrho_hat)
+    s_hat_n, delta_l_n = s_hat.copy(), delta_l_hat.copy()
+    delta_hat = np.zeros((n, 2))
     psi_d_n, u_d_n, r_d_n = np.empty(n), np.empty(n), np.empty(n)
     w_n, v_n = np.empty_like(w_hat), np.empty_like(v_hat)
     tau, tau_cmd = np.empty((n, 2)), np.empty((n, 2))
@@ -172,8 +243,18 @@ def _step(
     xi = np.empty(XI_DIM)
     z, sig, sigp = np.empty(neurons), np.empty(neurons), np.empty(neurons)
     for f in range(n):
+        # (O4) runs on the observer's ŝ, (19) on the measured s
+        obs = s_hat[f] if observer[f] else s[f]
         se0, se1, sdd0, sdd1, vrd0, vrd1, psi_bar, u_bar = _virtual(
-            g, s[f, 0], s[f, 1], s_d[f], s_c[f], varrho_hat[f], psi_d[f]
+            g,
+            obs[0],
+            obs[1],
+            s_d[f],
+            s_c[f],
+            varrho_hat[f],
+            observer[f],
+            delta_l_hat[f],
+            psi_d[f],
         )
         psi_d_dot = (psi_bar - psi_d[f]) / g.gamma1  # (23)
         u_d_dot = (u_bar - u_d[f]) / g.gamma2  # (23)
@@ -230,6 +311,14 @@ def _step(
         s_d_n[f, 1] = s_d[f, 1] + dt * sdd1
         varrho_n[f, 0] = varrho_hat[f, 0] + dt * vrd0
         varrho_n[f, 1] = varrho_hat[f, 1] + dt * vrd1
+        if observer[f]:
+            shd0, shd1, dld0, dld1, delta_hat[f, 0], delta_hat[f, 1] = _eso(
+                g, s[f, 0], s[f, 1], psi[f], u, v, s_hat[f], delta_l_hat[f]
+            )
+            s_hat_n[f, 0] = s_hat[f, 0] + dt * shd0
+            s_hat_n[f, 1] = _wrap(s_hat[f, 1] + dt * shd1)
+            delta_l_n[f, 0] = delta_l_hat[f, 0] + dt * dld0
+            delta_l_n[f, 1] = delta_l_hat[f, 1] + dt * dld1
         psi_d_n[f] = psi_d[f] + dt * psi_d_dot
         u_d_n[f] = u_d[f] + dt * (u_d_dot - hedge0)
         r_d_n[f] = r_d[f] + dt * (r_d_dot - hedge1)
@@ -240,8 +329,8 @@ def _step(
         nn_out[f, 0], nn_out[f, 1] = nn0, nn1
         nu_d_dot[f, 0], nu_d_dot[f, 1] = u_d_dot, r_d_dot
     return (
-        s_d_n, varrho_n, psi_d_n, u_d_n, r_d_n, w_n, v_n,
-        tau, tau_cmd, s_e, nu_e, nn_out, nu_d_dot,
+        s_d_n, varrho_n, psi_d_n, u_d_n, r_d_n, w_n, v_n, s_hat_n, delta_l_n,
+        tau, tau_cmd, s_e, nu_e, nn_out, nu_d_dot, delta_hat,
     )  # fmt: skip
 
 
@@ -249,7 +338,9 @@ class FormationController:
     """The control law of F followers with common gains, limits and nominal model.
 
     `model_based[f]` selects (54) instead of (41) for follower f; both share the
-    kinematic part (19)-(30) and the pseudo-control hedging.
+    kinematic part (19)-(30) and the pseudo-control hedging. `observer[f]` (default:
+    nobody) selects the kinematic law (O1)-(O4) instead of (19)-(20) for follower f;
+    (21)-(30) and the kinetic law are unchanged.
     """
 
     def __init__(
@@ -258,11 +349,19 @@ class FormationController:
         limits: ActuatorLimits,
         model: VesselModel,
         model_based: FloatArray,
+        observer: FloatArray | None = None,
     ) -> None:
         self.gains = gains
         self.limits = limits
         self.model = model
         self.model_based = np.asarray(model_based, dtype=bool)
+        self.observer = (
+            np.zeros_like(self.model_based)
+            if observer is None
+            else np.asarray(observer, dtype=bool)
+        )
+        if self.observer.shape != self.model_based.shape:
+            raise ValueError("model_based and observer need one entry per follower")
         self._g = _Gains(
             c=gains.command_filter_c,
             k_s1=gains.k_s[0],
@@ -286,6 +385,10 @@ class FormationController:
             pch2=gains.pch_inertia[1],
             reverse_surge=gains.reverse_surge,
             deadband=gains.omega_deadband_m_s,
+            l1_1=gains.eso_l1[0],
+            l1_2=gains.eso_l1[1],
+            l2_1=gains.eso_l2[0],
+            l2_2=gains.eso_l2[1],
             tau_u_min=limits.surge_force_min_n,
             tau_u_max=limits.surge_force_max_n,
             tau_r_max=limits.yaw_moment_max_nm,
@@ -310,7 +413,8 @@ class FormationController:
 
         s_d(0) = s(0), ϱ̂ = 0, Ŵ = 0 (Section V) and V̂ small seeded random per
         vessel id (zero when v_init_std = 0), ψ_d(0) = ψ̄(0), u_d(0) = ū(0),
-        r_d(0) = r̄(0): see controller_notes.md, pitfalls 1 and 7.
+        r_d(0) = r̄(0): see controller_notes.md, pitfalls 1 and 7. The observer
+        starts at ŝ(0) = s(0) and Δ̂_L(0) = 0: the leader starts at rest, where Δ_L = 0.
         """
         g = self.gains
         n, neurons = self.count, g.hidden_neurons
@@ -319,9 +423,15 @@ class FormationController:
             rng = np.random.default_rng([g.seed, int(vessel_id)])
             v_hat[f] = g.v_init_std * rng.standard_normal((XI_DIM, neurons))
         s = np.array(s, dtype=float)
-        varrho_hat = np.zeros((n, 2))
+        varrho_hat, delta_l_hat = np.zeros((n, 2)), np.zeros((n, 2))
         psi_d, u_d, r_d = _initial_filters(
-            self._g, np.asarray(psi, dtype=float), s, np.asarray(s_c, dtype=float), varrho_hat
+            self._g,
+            np.asarray(psi, dtype=float),
+            s,
+            np.asarray(s_c, dtype=float),
+            varrho_hat,
+            self.observer,
+            delta_l_hat,
         )
         return FormationState(
             s_d=s,
@@ -331,6 +441,8 @@ class FormationController:
             r_d=r_d,
             w_hat=np.zeros((n, neurons, 2)),
             v_hat=v_hat,
+            s_hat=s.copy(),
+            delta_l_hat=delta_l_hat,
         )
 
     def step(
@@ -347,6 +459,7 @@ class FormationController:
             self._g,
             self.model.params,
             self.model_based,
+            self.observer,
             state.s_d,
             state.varrho_hat,
             state.psi_d,
@@ -354,10 +467,12 @@ class FormationController:
             state.r_d,
             state.w_hat,
             state.v_hat,
+            state.s_hat,
+            state.delta_l_hat,
             np.ascontiguousarray(psi, dtype=float),
             np.ascontiguousarray(nu, dtype=float),
             np.ascontiguousarray(s, dtype=float),
             np.ascontiguousarray(s_c, dtype=float),
             float(dt_s),
         )
-        return FormationState(*out[:7]), FormationOutput(*out[7:])
+        return FormationState(*out[:9]), FormationOutput(*out[9:])

@@ -45,6 +45,12 @@ class FormationGains:
     reverse_surge: bool
     # Below this ‖ω̄‖ (m/s) the heading of ω̄ is meaningless and ψ̄ holds ψ_d.
     omega_deadband_m_s: float
+    # Extended-state observer (O1)-(O2) of the `nn-dsc-observer` law (beyond the paper; the
+    # laws (19) of `paper` and `default` do not use it): diag of L1 (1/s) and L2 (1/s²).
+    # L1 = 2ω_o, L2 = ω_o² puts both poles of each channel's error dynamics at −ω_o; ω_o = 1
+    # rad/s (README, "Beyond the paper: nn-dsc-observer": faster buys little, costs noise).
+    eso_l1: tuple[float, float] = (2.0, 2.0)
+    eso_l2: tuple[float, float] = (1.0, 1.0)
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -62,6 +68,8 @@ class FormationGains:
                 raise ConfigError(f"gain {name} must be positive")
         if min(self.delta) <= 0 or min(self.pch_inertia) <= 0:
             raise ConfigError("gains delta and pch_inertia must be positive")
+        if min(self.eso_l1) <= 0 or min(self.eso_l2) <= 0:
+            raise ConfigError("gains eso_l1 and eso_l2 must be positive (a Hurwitz observer)")
         if self.hidden_neurons < 1:
             raise ConfigError("gain hidden_neurons must be at least 1")
 

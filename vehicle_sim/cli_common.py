@@ -12,14 +12,23 @@ from pathlib import Path
 from vehicle_sim.errors import ConfigError
 
 
-def positive_float(text: str) -> float:
+def _non_negative(text: str, allow_zero: bool) -> float:
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(value) or value <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text!r}")
+    if not math.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
+        bound = ">= 0" if allow_zero else "> 0"
+        raise argparse.ArgumentTypeError(f"must be a finite number {bound}, got {text!r}")
     return value
+
+
+def positive_float(text: str) -> float:
+    return _non_negative(text, allow_zero=False)
+
+
+def non_negative_float(text: str) -> float:
+    return _non_negative(text, allow_zero=True)
 
 
 def port_number(text: str) -> int:

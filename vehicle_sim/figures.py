@@ -11,7 +11,6 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from vehicle_sim.inprocess import RunRecord
-from vehicle_sim.metrics import position_errors
 
 
 def _save(fig: plt.Figure, path: Path) -> Path:
@@ -106,23 +105,70 @@ def _state_plot(record: RunRecord, column: int, ylabel: str, title: str, path: P
 
 def formation_errors(record: RunRecord, path: Path) -> Path:
     """Fig. 8: position error of each follower (NN-DSC against model-based where both run)."""
-    rows = _rows(record)
+    errors = record.follower_position_errors()
     fig, ax = plt.subplots(figsize=(8, 3.5))
     for j, fid in enumerate(record.follower_ids):
         spec = record.scenario.vessel(int(fid))
-        err = position_errors(
-            record.t_s,
-            record.states[:, rows[int(fid)], :2],
-            record.states[:, record.leader_rows[j], :2],
-            record.s_c[j],
-        )
-        ax.plot(record.t_s, err, lw=1.0, label=f"F{fid} ({spec.controller.value})")
+        ax.plot(record.t_s, errors[:, j], lw=1.0, label=f"F{fid} ({spec.controller.value})")
     ax.set_yscale("log")
     ax.set_xlabel("t (s)")
     ax.set_ylabel("position error (m)")
     ax.grid(alpha=0.3, which="both")
     ax.legend()
     ax.set_title("Formation position error")
+    return _save(fig, path)
+
+
+def law_comparison(records: dict[str, RunRecord], path: Path) -> Path:
+    """Position error of each follower over time, one panel per follower, one line per law
+    (the runs of `records` share a scenario geometry: the same followers in the same order)."""
+    first = next(iter(records.values()))
+    f = len(first.follower_ids)
+    fig, axes = plt.subplots(f, 1, figsize=(8, 1.9 * f + 0.6), sharex=True, squeeze=False)
+    for label, record in records.items():
+        errors = record.follower_position_errors()
+        for j, ax in enumerate(axes[:, 0]):
+            ax.plot(record.t_s, errors[:, j], lw=0.9, label=label)
+    for j, ax in enumerate(axes[:, 0]):
+        ax.set_yscale("log")
+        ax.set_ylabel(f"F{first.follower_ids[j]} error (m)")
+        ax.grid(alpha=0.3, which="both")
+    axes[0, 0].legend(loc="upper right")
+    axes[0, 0].set_title(f"{first.scenario.name}: formation position error")
+    axes[-1, 0].set_xlabel("t (s)")
+    return _save(fig, path)
+
+
+def steady_error_sweep(
+    x: list[float],
+    series: dict[str, tuple[np.ndarray, np.ndarray]],
+    x_label: str,
+    title: str,
+    path: Path,
+    reference: tuple[np.ndarray, str] | None = None,
+    x_ticks: list[str] | None = None,
+) -> Path:
+    """Steady position error (mean over followers, min-max band) and the saturated fraction
+    after 10 s (max over followers) against a swept parameter. `series[label]` holds the
+    errors (len(x), F) and saturated fractions (len(x), F); `reference` an extra error curve."""
+    fig, (a, b) = plt.subplots(2, 1, figsize=(7.5, 6), sharex=True, height_ratios=(2, 1))
+    for label, (err, sat) in series.items():
+        (line,) = a.plot(x, err.mean(axis=1), "o-", lw=1.2, label=label)
+        a.fill_between(x, err.min(axis=1), err.max(axis=1), color=line.get_color(), alpha=0.2)
+        b.plot(x, sat.max(axis=1), "o-", color=line.get_color(), lw=1.2, label=label)
+    if reference is not None:
+        a.plot(x, reference[0], "k:", lw=1.0, label=reference[1])
+    a.set_yscale("log")
+    a.set_ylabel("steady position error (m RMS)")
+    a.grid(alpha=0.3, which="both")
+    a.legend()
+    a.set_title(title)
+    b.set_ylabel("saturated fraction\nafter 10 s (max)")
+    b.set_ylim(-0.05, 1.05)
+    b.set_xlabel(x_label)
+    b.grid(alpha=0.3)
+    if x_ticks is not None:
+        b.set_xticks(x, x_ticks)
     return _save(fig, path)
 
 

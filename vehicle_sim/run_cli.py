@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
@@ -11,8 +12,8 @@ from tqdm import tqdm
 
 from autopilot.gains import PRESETS, gains_by_name
 from vehicle_sim import figures
-from vehicle_sim.cli_common import output_dir, positive_float, run_main
-from vehicle_sim.inprocess import run
+from vehicle_sim.cli_common import non_negative_float, output_dir, positive_float, run_main
+from vehicle_sim.inprocess import MeasurementNoise, run
 from vehicle_sim.run_output import fleet_metrics, write_metrics_json, write_trajectories_csv
 from vehicle_sim.scenario import ControllerKind, controller_kind, load_scenario, shipped_scenarios
 
@@ -37,6 +38,19 @@ def parser() -> argparse.ArgumentParser:
         choices=[k.value for k in ControllerKind],
         help="override every follower's controller",
     )
+    p.add_argument(
+        "--noise-rho-m",
+        type=non_negative_float,
+        default=0.0,
+        help="std of Gaussian noise on the measured range ρ, m (0)",
+    )
+    p.add_argument(
+        "--noise-lambda-deg",
+        type=non_negative_float,
+        default=0.0,
+        help="std of Gaussian noise on the measured LOS angle λ, degrees (0)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the measurement noise (0)")
     p.add_argument("--out", type=Path, default=None, help="run directory (runs/<scenario>)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -59,7 +73,8 @@ def _main(argv: list[str] | None) -> int:
         done[0] = k
 
     start = time.perf_counter()
-    record = run(scenario, gains, args.duration, args.dt, progress=progress)
+    noise = MeasurementNoise(args.noise_rho_m, math.radians(args.noise_lambda_deg), args.seed)
+    record = run(scenario, gains, args.duration, args.dt, progress=progress, noise=noise)
     wall = time.perf_counter() - start
     bar.close()
     write_trajectories_csv(
@@ -73,6 +88,12 @@ def _main(argv: list[str] | None) -> int:
         "dt_s": args.dt,
         "wall_s": wall,
     }
+    if noise.active:
+        header["measurement_noise"] = {
+            "rho_std_m": args.noise_rho_m,
+            "lambda_std_deg": args.noise_lambda_deg,
+            "seed": args.seed,
+        }
     write_metrics_json(out / "metrics.json", header, metrics)
     if not args.no_figures:
         figures.write_all(record, out)

@@ -23,6 +23,7 @@ from vehicle_sim.model import ActuatorLimits, Perturbations, VesselModel, model_
 class ControllerKind(enum.Enum):
     NN_DSC = "nn-dsc"  # (19), (29), (41)
     MODEL_BASED = "model-based"  # (19), (29), (54)
+    NN_DSC_OBSERVER = "nn-dsc-observer"  # (O1)-(O4) in place of (19)-(20), (29), (41)
 
 
 def controller_kind(name: str) -> ControllerKind:
