@@ -173,8 +173,10 @@ class FleetBus:
             s = self._samples.get(time_usec)
             if s is not None:
                 return s
-            if not self._leader_alive or time.monotonic() >= deadline:
-                return None
+            newest = self._latest
+            passed = newest is not None and time_usec < newest.time_usec != HELLO_TIME_USEC
+            if passed or not self._leader_alive or time.monotonic() >= deadline:
+                return None  # (a later step arrived: this one never will)
             time.sleep(pause)
             pause = min(2.0 * pause, longest)
 

@@ -77,6 +77,15 @@ class FleetControl:
         self.leader_states: list[LeaderState] = [a.initial_state(1) for a in self.leader_autopilots]
         self.last_leader_outputs: list[LeaderOutput] = []
 
+    def warm_up(self, dt_s: float) -> None:
+        """One throw-away step from the start poses, then reset: compiles (or loads from
+        numba's cache) every kernel before the first real step, which must be fast."""
+        x0 = self.scenario.initial_states()
+        rows = [self.scenario.index[v.id] for v in self.vessels]
+        leaders = [self.scenario.index[v.leader] for v in self.followers if v.leader is not None]
+        self.step(x0[rows], x0[leaders, :2], dt_s)
+        self.reset()
+
     def reset(self) -> None:
         """Back to a clean state: the next step initialises every filter anew."""
         self.formation_state = None

@@ -26,6 +26,7 @@ from vehicle_sim.sitl_protocol import (
     encode_statustext,
     mavlink,
     new_codec,
+    parse_datagram,
 )
 
 log = logging.getLogger("asv-autopilot.link")
@@ -67,10 +68,11 @@ class SimulatorLink:
             log.warning("simulator link: ignoring %s (logged once)", reason)
 
     def receive_state(self, timeout_s: float) -> StateFrame | None:
-        """The next valid state from the simulator, or None after timeout_s.
+        """The newest valid state from the simulator, or None after timeout_s.
 
-        In real-time mode, states that queued up while this autopilot was busy are
-        skipped: it answers the newest one, as a real autopilot drops stale frames.
+        States that queued up while this autopilot was busy are skipped: in real time
+        they are stale, in lockstep the simulator has stopped waiting for them. It
+        answers the newest one, as a real autopilot drops stale frames.
         """
         self.sock.settimeout(timeout_s)
         state = None
@@ -84,22 +86,17 @@ class SimulatorLink:
                 return state
             newest = self._decode(data)
             if newest is not None:
-                if self.lockstep:
-                    return newest
                 state = newest
                 self.sock.settimeout(0.0)  # drain what is queued, keep the newest
 
     def _decode(self, data: bytes) -> StateFrame | None:
         self.stats.received += 1
-        try:
-            messages = self._parser.parse_buffer(data) or []
-        except Exception:  # pymavlink raises on some malformed frames even when robust
-            messages = []
+        messages = parse_datagram(self._parser, data)
         if not messages:
             self._reject("datagram that is not MAVLink")
         state = None
         for msg in messages:
-            if isinstance(msg, mavlink.MAVLink_bad_data):
+            if msg is None or isinstance(msg, mavlink.MAVLink_bad_data):
                 self._reject("datagram that is not MAVLink")
             elif msg.get_srcSystem() != SIM_SYSTEM_ID:
                 self._reject("message from an unexpected system id")

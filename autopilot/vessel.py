@@ -65,7 +65,7 @@ class AutopilotConfig:
     dt_s: float = 0.01
     lockstep: bool = True
     leader_timeout_s: float = 1.0  # wall s without leader positions before the failsafe
-    lockstep_wait_s: float = 0.5  # wall s to wait for the leader's sample of step k − 1
+    lockstep_wait_s: float = 0.2  # wall s to wait for the leader's sample of step k − 1
     heartbeat_period_s: float = 1.0
 
 
@@ -84,6 +84,7 @@ class VesselAutopilot:
         self.link = link
         self.bus = bus
         self.fleet = FleetControl(scenario, (self.spec,), gains)
+        self.fleet.warm_up(config.dt_s)  # before the first HEARTBEAT: step 0 must be fast
         self.armed = True
         self.mode = Mode.FORMATION if self.spec.is_follower else Mode.LEADER_PATH
         self.last_time_usec: int | None = None

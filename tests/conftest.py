@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from sitl_helpers import sitl_stack  # noqa: F401  (the fixture, for every test module)
+from sitl_helpers import sitl_stack, warm_jit_cache  # noqa: F401  (fixtures for every module)
 
 
 def pytest_configure(config):

@@ -23,12 +23,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import psutil
 import pytest
 
+try:
+    import psutil
+except ImportError:  # not a dependency of the project: fall back on pgrep
+    psutil = None
+
+from autopilot.fleet import FleetControl
+from autopilot.gains import gains_by_name
+from vehicle_sim import inprocess
 from vehicle_sim.metrics import position_errors
 from vehicle_sim.run_output import read_trajectories_csv
-from vehicle_sim.scenario import Scenario
+from vehicle_sim.scenario import Scenario, load_scenario
 
 HOST = "127.0.0.1"
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -64,16 +71,16 @@ def port_is_free(port: int) -> bool:
 def free_port_block(size: int, lo: int = 20000, hi: int = 60000, attempts: int = 500) -> int:
     """The first port of `size` contiguous ports that are free for UDP and TCP.
 
-    Picked at random in [lo, hi) outside the kernel's ephemeral range (so that no
-    ephemeral socket of a running process can take one of them later) and never
-    handed out twice in this test session.
+    Picked at random in [lo, hi), preferably outside the kernel's ephemeral range (so
+    that no ephemeral socket of a running process can take one of them later), and
+    never handed out twice in this test session.
     """
     eph_lo, eph_hi = _ephemeral_range()
     rng = random.Random()  # seeded from the OS: independent pytest sessions differ
-    for _ in range(attempts):
+    for attempt in range(attempts):
         base = rng.randrange(lo, hi - size)
         ports = range(base, base + size)
-        if base + size > eph_lo and base <= eph_hi:
+        if attempt < attempts // 2 and base + size > eph_lo and base <= eph_hi:
             continue
         with _reserved_lock:
             if any(p in _reserved for p in ports):
@@ -132,6 +139,30 @@ def wait_for_log(path: Path, pattern: str, timeout_s: float, start: int = 0) -> 
             tail = "\n".join(read_text(path).splitlines()[-15:])
             pytest.fail(f"no line matching {pattern!r} in {path} within {timeout_s} s:\n{tail}")
         time.sleep(0.02)
+
+
+def wait_in_lockstep(sim_log: Path, vessel_ids: Sequence[int], timeout_s: float) -> None:
+    """Wait until no vessel is timed out in the simulator's log: every "vessel N: no
+    actuator frame" line is followed by a "vessel N: autopilot back in lockstep" one."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        lines = read_text(sim_log).splitlines()
+        out = []
+        for vid in vessel_ids:
+            last_out = max(
+                (i for i, ln in enumerate(lines) if f"vessel {vid}: no actuator frame" in ln),
+                default=-1,
+            )
+            back = any(
+                f"vessel {vid}: autopilot back in lockstep" in ln for ln in lines[last_out + 1 :]
+            )
+            if last_out >= 0 and not back:
+                out.append(vid)
+        if not out:
+            return
+        if time.monotonic() > deadline:
+            pytest.fail(f"vessel(s) {out} timed out in lockstep, not back within {timeout_s} s")
+        time.sleep(0.05)
 
 
 # --------------------------------------------------------------------------- processes
@@ -232,9 +263,7 @@ class SitlStack:
         self._files = []
         out.mkdir(parents=True, exist_ok=True)
 
-    def start(
-        self, name: str, module: str, args: Sequence[str], pipe_stdout: bool = False
-    ) -> Proc:
+    def start(self, name: str, module: str, args: Sequence[str], pipe_stdout: bool = False) -> Proc:
         log = self.out / f"{name}.log"
         f = open(log, "w", encoding="utf-8")  # noqa: SIM115 (closed in stop())
         self._files.append(f)
@@ -337,28 +366,78 @@ def sitl_stack(tmp_path: Path) -> Iterator[SitlStack]:
         stack.stop()
 
 
-def run_bounded(cmd: Sequence[str], timeout_s: float, cwd: Path | None = None):
-    """Run cmd in its own process group; on timeout kill the whole group and fail.
-    Returns the CompletedProcess (text stdout and stderr)."""
+@pytest.fixture(scope="session")
+def warm_jit_cache() -> None:
+    """Compile the package's numba kernels once, in this process, before any SITL test.
+
+    They are cached on disk (cache=True), so every child process then loads them in a
+    fraction of a second instead of compiling for seconds on its first control step,
+    which the simulator would take for a dead autopilot (see the cold-start test).
+    """
+    scenario = load_scenario("paper-line")
+    gains = gains_by_name("default")
+    inprocess.run(scenario, gains, 0.05, 0.01)
+    x = scenario.initial_states()
+    for spec in scenario.vessels:  # as autopilot.vessel calls them: one vessel each
+        fleet = FleetControl(scenario, (spec,), gains)
+        row = scenario.index[spec.id]
+        own = np.array(x[row])[None, :]
+        if spec.leader is None:
+            fleet.step(own, np.zeros((0, 2)), 0.01)
+        else:
+            leader = x[scenario.index[spec.leader]]
+            fleet.step(own, np.array([[leader[0], leader[1]]]), 0.01)
+
+
+@dataclass
+class Finished:
+    args: list[str]
+    returncode: int
+    stdout: str
+    stderr: str
+    pgid: int  # its process group (its children's too, unless they left it)
+
+
+@contextlib.contextmanager
+def bounded_run(
+    cmd: Sequence[str], timeout_s: float, env: dict[str, str] | None = None
+) -> Iterator[Finished]:
+    """Run cmd to completion in a new process group (fails the test after timeout_s);
+    on leaving the block, SIGKILL whatever is left in that group."""
+    args = list(map(str, cmd))
     popen = subprocess.Popen(
-        list(map(str, cmd)),
+        args,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         stdin=subprocess.DEVNULL,
         text=True,
-        env=ENV,
-        cwd=cwd,
+        env=env or ENV,
         start_new_session=True,
     )
     try:
-        out, err = popen.communicate(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        kill_group(popen.pid)
-        out, err = popen.communicate(timeout=30)
-        pytest.fail(f"{cmd[:4]} did not finish within {timeout_s} s:\n{err[-3000:]}")
+        try:
+            out, err = popen.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            kill_group(popen.pid)
+            out, err = popen.communicate(timeout=30)
+            pytest.fail(f"{' '.join(args[:4])} did not finish within {timeout_s} s:\n{err[-3000:]}")
+        yield Finished(args, popen.returncode, out, err, popen.pid)
     finally:
-        kill_group(popen.pid)  # whatever the launcher may have left behind
-    return subprocess.CompletedProcess(popen.args, popen.returncode, out, err)
+        kill_group(popen.pid)
+        if popen.poll() is None:
+            popen.kill()
+            popen.wait(10)
+
+
+@contextlib.contextmanager
+def bounded_udp(port: int = 0) -> Iterator[socket.socket]:
+    """A UDP socket bound to 127.0.0.1:port (0: any free port), closed on leaving."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.bind((HOST, port))
+        yield sock
+    finally:
+        sock.close()
 
 
 def kill_group(pgid: int) -> None:
@@ -367,8 +446,10 @@ def kill_group(pgid: int) -> None:
 
 
 def leftover_processes(markers: Sequence[str], pgid: int | None = None) -> list[str]:
-    """Live processes (not this one) whose command line has one of `markers` as an
-    argument, or that belong to process group `pgid`."""
+    """Live processes (not this one) whose command line has one of `markers` as a whole
+    argument, or that belong to process group `pgid` (psutil if installed, else pgrep)."""
+    if psutil is None:
+        return _leftovers_pgrep(markers, pgid)
     me = os.getpid()
     found = []
     for p in psutil.process_iter(["pid", "cmdline", "status"]):
@@ -382,6 +463,20 @@ def leftover_processes(markers: Sequence[str], pgid: int | None = None) -> list[
         except (psutil.Error, ProcessLookupError, PermissionError):
             continue
     return found
+
+
+def _leftovers_pgrep(markers: Sequence[str], pgid: int | None) -> list[str]:
+    queries = [["-f", f"(^| ){re.escape(m)}( |$)"] for m in markers]
+    if pgid is not None:
+        queries.append(["-g", str(pgid)])
+    found: set[str] = set()
+    for q in queries:
+        out = subprocess.run(
+            ["pgrep", "-a", *q], capture_output=True, text=True, timeout=10, check=False
+        )
+        found.update(line for line in out.stdout.splitlines() if line.strip())
+    me = str(os.getpid())
+    return sorted(line for line in found if line.split()[0] != me)
 
 
 def wait_no_leftovers(markers: Sequence[str], pgid: int | None = None, timeout_s: float = 5.0):

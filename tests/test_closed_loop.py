@@ -8,7 +8,7 @@ import pytest
 from autopilot.fleet import FleetControl
 from autopilot.gains import DEFAULT
 from vehicle_sim.dynamics import Dynamics
-from vehicle_sim.inprocess import RunRecord, initial_states, run
+from vehicle_sim.inprocess import RunRecord, run
 from vehicle_sim.metrics import position_errors
 from vehicle_sim.scenario import ControllerKind, load_scenario, parse_scenario
 
@@ -114,7 +114,7 @@ def run_fleet(scenario, gains, duration_s: float, dt_s: float = DT):
     fleet = FleetControl(scenario, scenario.vessels, gains)
     dyn = Dynamics(scenario.model, scenario.perturbations)
     rows = [scenario.index[v.leader] for v in fleet.followers]
-    x = initial_states(scenario)
+    x = scenario.initial_states()
     previous = x
     t, nu_e, s_e, states, cross = [], [], [], [], []
     for k in range(round(duration_s / dt_s) + 1):

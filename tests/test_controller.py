@@ -14,7 +14,6 @@ from autopilot.gains import DEFAULT, PAPER, FormationGains, gains_by_name
 from autopilot.los import los_measurement, wrap_angle
 from vehicle_sim.dynamics import Dynamics
 from vehicle_sim.errors import ConfigError
-from vehicle_sim.inprocess import initial_states
 from vehicle_sim.model import DO_PAN, ActuatorLimits
 from vehicle_sim.scenario import load_scenario
 
@@ -204,7 +203,7 @@ def _closed_loop_fleet(gains: FormationGains, steps: int) -> FleetControl:
     fleet = FleetControl(scenario, scenario.vessels, gains)
     dyn = Dynamics(scenario.model, scenario.perturbations)
     rows = [scenario.index[v.leader] for v in fleet.followers]
-    x = initial_states(scenario)
+    x = scenario.initial_states()
     previous = x
     dt = 0.01
     for k in range(steps):

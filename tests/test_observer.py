@@ -20,7 +20,7 @@ from autopilot.gains import DEFAULT
 from autopilot.los import delta, los_measurement
 from vehicle_sim import launch, run_cli
 from vehicle_sim.errors import ConfigError
-from vehicle_sim.inprocess import MeasurementNoise, RunRecord, initial_states, run
+from vehicle_sim.inprocess import MeasurementNoise, RunRecord, run
 from vehicle_sim.model import DO_PAN, ActuatorLimits
 from vehicle_sim.run_output import fleet_metrics
 from vehicle_sim.scenario import ControllerKind, controller_kind, load_scenario, parse_scenario
@@ -145,7 +145,7 @@ def test_first_observer_step_equals_the_robust_law():
     """ŝ(0) = s(0), Δ̂_L(0) = 0 and ϱ̂(0) = 0: at t = 0, (O4) and (19) give the same ω̄, so the
     observer adds no start-up transient (pitfall 1)."""
     scenario = load_scenario("paper-line")
-    own = initial_states(scenario)
+    own = scenario.initial_states()
     rows = [scenario.index[v.leader] for v in scenario.followers]
     a = FleetControl(scenario, scenario.vessels, DEFAULT).step(own, own[rows, :2], DT)
     obs = scenario.with_controller(OBSERVER)

@@ -77,14 +77,6 @@ class RunRecord:
         )
 
 
-def initial_states(scenario: Scenario) -> FloatArray:
-    """(N, 6): start poses of the scenario, at rest."""
-    x0 = np.zeros((len(scenario.vessels), STATE_DIM))
-    for k, v in enumerate(scenario.vessels):
-        x0[k, :3] = (v.north_m, v.east_m, v.yaw_rad)
-    return x0
-
-
 def leader_positions(scenario: Scenario, fleet: FleetControl, states: FloatArray) -> FloatArray:
     """(F, 2) positions of each follower's leader taken from all vessels' states (N, 6)."""
     rows = [scenario.index[v.leader] for v in fleet.followers if v.leader is not None]
@@ -119,7 +111,7 @@ def run(
     leader_rows = np.array(
         [scenario.index[v.leader] for v in fleet.followers if v.leader is not None], dtype=int
     )
-    x = initial_states(scenario)
+    x = scenario.initial_states()
     previous = x
     chunk = max(1, steps // 100)
     noise = noise or MeasurementNoise()

@@ -15,6 +15,8 @@ from importlib import resources
 from pathlib import Path as FsPath
 from typing import Any
 
+import numpy as np
+
 from autopilot.leader import CirclePath, LinePath, Path, SinePath, WaypointPath
 from vehicle_sim.errors import ConfigError
 from vehicle_sim.model import ActuatorLimits, Perturbations, VesselModel, model_by_name
@@ -74,6 +76,13 @@ class Scenario:
 
     def vessel(self, vessel_id: int) -> VesselSpec:
         return self.vessels[self.index[vessel_id]]
+
+    def initial_states(self) -> np.ndarray:
+        """(N, 6) [x, y, ψ, u, v, r]: the start poses, at rest."""
+        x0 = np.zeros((len(self.vessels), 6))
+        for k, v in enumerate(self.vessels):
+            x0[k, :3] = (v.north_m, v.east_m, v.yaw_rad)
+        return x0
 
     def with_controller(self, kind: ControllerKind) -> Scenario:
         """Every follower on `kind` (the runners' --controller override)."""

@@ -1,8 +1,9 @@
 """The simulator's link module: one MAVLink 2 UDP socket per vessel on 127.0.0.1.
 
 Vessel i of the scenario is served on port_base + i. The autopilot's address is
-learned from its first valid packet (HEARTBEAT or actuator controls) and
-updated whenever a valid packet comes from elsewhere (a restarted autopilot).
+learned from its HEARTBEAT (sent at start and at 1 Hz) and moves with the next
+HEARTBEAT from elsewhere (a restarted autopilot); actuator frames are taken only
+from that address.
 Every datagram is validated: not MAVLink, wrong system id, unexpected type,
 non-finite or out-of-range values are counted and logged once per reason.
 """
@@ -28,6 +29,7 @@ from vehicle_sim.sitl_protocol import (
     encode_state,
     mavlink,
     new_codec,
+    parse_datagram,
 )
 
 log = logging.getLogger("asv-sim.link")
@@ -117,10 +119,7 @@ class SimLink:
     def _parse(self, index: int, data: bytes, addr: tuple[str, int]) -> list[Received]:
         stats = self.stats[index]
         stats.received += 1
-        try:
-            messages = self._parsers[index].parse_buffer(data) or []
-        except Exception:  # pymavlink raises on some malformed frames even when robust
-            messages = [None]
+        messages = parse_datagram(self._parsers[index], data)
         out: list[Received] = []
         if not messages:
             self._reject(index, "datagram that is not MAVLink")
@@ -139,12 +138,14 @@ class SimLink:
                     log.info("vessel %d: mode %d", self.vessel_ids[index], msg.custom_mode)
                 out.append(Received(index, None))
             elif kind == "HIL_ACTUATOR_CONTROLS":
+                if addr != self.peers[index]:
+                    self._reject(index, "actuator frame from an address that sent no HEARTBEAT")
+                    continue
                 try:
                     frame = decode_actuators(msg, self.limits)
                 except ProtocolError as exc:
                     self._reject(index, str(exc))
                     continue
-                self.peers[index] = addr
                 out.append(Received(index, frame))
             elif kind == "STATUSTEXT":
                 text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")

@@ -20,10 +20,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vehicle_sim.dynamics import STATE_DIM, Dynamics
-from vehicle_sim.inprocess import initial_states
 from vehicle_sim.model import FloatArray
 from vehicle_sim.scenario import Scenario
-from vehicle_sim.sim_link import SimLink
+from vehicle_sim.sim_link import Received, SimLink
 from vehicle_sim.sitl_protocol import StateFrame, dt_usec
 
 log = logging.getLogger("asv-sim")
@@ -65,6 +64,8 @@ class Simulator:
         self.link = link
         self.reset_counter = reset_counter
         self.dynamics = Dynamics(scenario.model, scenario.perturbations)
+        x0 = scenario.initial_states()
+        self.dynamics.rk4_step(0.0, x0, np.zeros((len(x0), 2)), clock.dt_s)  # compile now
         self.ids = [v.id for v in scenario.vessels]
         self.steps = round(clock.duration_s / clock.dt_s) + 1
         n = len(self.ids)
@@ -103,30 +104,41 @@ class Simulator:
         if self.link.stats[i].reject("actuator frame with a wrong step counter"):
             log.warning("vessel %d: ignoring actuator frame with a wrong step counter", vid)
 
+    def _handle(self, rec: Received, t_usec: int, tau: FloatArray, sent_s: list[float]) -> bool:
+        """Take one received frame; True if it answers this step."""
+        i, frame = rec.index, rec.actuators
+        if frame is None or frame.time_usec != t_usec:
+            if frame is not None:
+                self._late(i)
+            if self.silent[i]:
+                self.rejoining[i] = True  # alive again: wait for it from the next step on
+            return False
+        tau[i] = frame.tau if frame.armed else 0.0
+        self.result.step_latency_us.append(1e6 * (time.perf_counter() - sent_s[i]))
+        if self.silent[i]:
+            log.info("vessel %d: autopilot back in lockstep", self.ids[i])
+        self.silent[i] = self.rejoining[i] = False
+        return True
+
     def _exchange_lockstep(self, t_usec: int, tau: FloatArray, sent_s: list[float]) -> None:
+        """Wait for this step's controls of every live or rejoining vessel (up to the timeout).
+
+        The sockets are read every step, even when no vessel is waited for, so silent
+        autopilots (and a fleet that is silent as a whole) can always come back.
+        (`poll` returns at the first datagram: a pacing wait is at most one dt.)
+        """
         n = len(self.ids)
         waiting = {i for i in range(n) if (not self.silent[i] or self.rejoining[i])}
+        # with nobody to wait for, go no faster than real time, so that autopilots
+        # coming back are not left behind by a free-running simulator
+        for rec in self.link.poll(0.0 if waiting else self.clock.dt_s):
+            if self._handle(rec, t_usec, tau, sent_s):
+                waiting.discard(rec.index)
         deadline = time.monotonic() + self.clock.autopilot_timeout_s
-        while waiting:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                break
+        while waiting and (remaining := deadline - time.monotonic()) > 0:
             for rec in self.link.poll(remaining):
-                frame = rec.actuators
-                if frame is None:
-                    continue
-                i = rec.index
-                if frame.time_usec != t_usec:
-                    self._late(i)
-                    if self.silent[i]:
-                        self.rejoining[i] = True
-                    continue
-                tau[i] = frame.tau if frame.armed else 0.0
-                self.result.step_latency_us.append(1e6 * (time.perf_counter() - sent_s[i]))
-                if self.silent[i]:
-                    log.info("vessel %d: autopilot back in lockstep", self.ids[i])
-                self.silent[i] = self.rejoining[i] = False
-                waiting.discard(i)
+                if self._handle(rec, t_usec, tau, sent_s):
+                    waiting.discard(rec.index)
         for i in waiting:
             if self.rejoining[i]:
                 self.rejoining[i] = False
@@ -137,7 +149,7 @@ class Simulator:
         """Integrate all steps; stops early (results kept) on KeyboardInterrupt."""
         c = self.clock
         step_us = dt_usec(c.dt_s)
-        x = initial_states(self.scenario)
+        x = self.scenario.initial_states()
         n = len(self.ids)
         latest = np.zeros((n, 2))  # real-time mode: last controls received per vessel
         last_rx = [time.monotonic()] * n

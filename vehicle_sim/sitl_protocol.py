@@ -50,6 +50,22 @@ def new_codec(system_id: int, component_id: int) -> mavlink.MAVLink:
     return codec
 
 
+def parse_datagram(codec: mavlink.MAVLink, data: bytes) -> list[mavlink.MAVLink_message | None]:
+    """The messages of one UDP datagram; [] or bad-data entries if it holds none.
+
+    Each datagram is parsed from an empty buffer: a truncated frame must not wait for
+    (and swallow) the start of the next datagram, as pymavlink's stream parser would.
+    """
+    codec.buf = bytearray()
+    codec.buf_index = 0
+    codec.expected_length = mavlink.HEADER_LEN_V1 + 2
+    codec.have_prefix_error = False
+    try:
+        return list(codec.parse_buffer(data) or [])
+    except Exception:  # pymavlink raises on some malformed frames even when robust
+        return [None]
+
+
 def dt_usec(dt_s: float) -> int:
     return round(dt_s * 1e6)
 
