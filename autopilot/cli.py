@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
+import os
 import signal
 import sys
 import threading
@@ -47,8 +49,18 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def _no_wakeup_preemption() -> None:
+    """SCHED_BATCH: a woken autopilot does not preempt the simulator in the middle of
+    sending the states of a lockstep step (measured on 2 cores: sendto() took ~140 µs
+    while the woken receiver ran on the sender's core). Linux only; harmless elsewhere."""
+    if hasattr(os, "sched_setscheduler"):
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+
+
 def _main(argv: list[str] | None) -> int:
     args = parser().parse_args(argv)
+    _no_wakeup_preemption()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     scenario = load_scenario(args.scenario)
     if args.controller:
