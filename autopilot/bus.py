@@ -12,8 +12,9 @@ of its leader's samples came through: Zenoh propagates declarations
 asynchronously, and a sample published before the route exists is lost.
 
 Default topology: peer mode, multicast scouting off, each vessel listening on
-tcp/127.0.0.1:(ZENOH_PORT_BASE + index) and connecting to every other vessel,
-so nothing needs to be started by hand. With `connect` set to a router's
+tcp/127.0.0.1:(ZENOH_PORT_BASE + index) and a follower connecting to its leader's
+listener (the formation graph is the link graph), so nothing needs to be started
+by hand. With `connect` set to a router's
 endpoint (and `listen` empty) the same code talks through `asv-router`.
 """
 

@@ -44,7 +44,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--zenoh-connect",
         action="append",
-        help="Zenoh endpoint to connect to (default every other vessel's listener)",
+        help="Zenoh endpoint to connect to (default: the leader's listener)",
     )
     return p
 
@@ -75,9 +75,12 @@ def _main(argv: list[str] | None) -> int:
 
     listen = args.zenoh_listen or [endpoint(index)]
     listen = [e for e in listen if e != "none"]
-    connect = args.zenoh_connect or [
-        endpoint(i) for i in range(len(scenario.vessels)) if i != index
-    ]
+    # A follower connects to its leader's listener only (a tree, not a full mesh: with
+    # every vessel connecting to every other at once, Zenoh 1.10 was seen to hang in
+    # declare_publisher at 10 vessels). A leader connects to nobody and waits.
+    connect = args.zenoh_connect or (
+        [endpoint(scenario.index[spec.leader])] if spec.leader is not None else []
+    )
     bus = FleetBus(args.id, spec.leader, BusConfig(args.zenoh_mode, tuple(listen), tuple(connect)))
     link = SimulatorLink(
         args.host, args.sim_port_base + index, args.id, scenario.limits, not args.realtime

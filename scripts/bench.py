@@ -6,7 +6,8 @@ asserted in tests). Prints a table and writes bench.json.
     python scripts/bench.py --quick    # a reduced set, under a minute
 
 Measures, side by side in one run: `paper-line` in-process (100 s at dt 0.01) wall time,
-and the lockstep SITL real-time factor for formations of 5, 10 and 20 vessels.
+and the lockstep SITL real-time factor for formations of 5, 10 and 20 vessels, with the
+wall time from a state leaving the simulator to the vessel's controls arriving.
 """
 
 from __future__ import annotations
@@ -61,7 +62,7 @@ def bench_in_process(duration_s: float) -> dict[str, float]:
     return {"paper_line_wall_s": wall, "paper_line_duration_s": duration_s}
 
 
-def bench_sitl(vessels: int, duration_s: float, port_base: int) -> float:
+def bench_sitl(vessels: int, duration_s: float, port_base: int) -> dict[str, float]:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / f"vee-{vessels}.toml"
         path.write_text(vee_formation_toml(vessels), encoding="utf-8")
@@ -83,8 +84,7 @@ def bench_sitl(vessels: int, duration_s: float, port_base: int) -> float:
             str(port_base + 100),
         ]
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, timeout=900)
-        metrics = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
-        return float(metrics["real_time_factor"])
+        return json.loads((out / "sim_status.json").read_text(encoding="utf-8"))
 
 
 def main() -> int:
@@ -95,14 +95,21 @@ def main() -> int:
     results: dict[str, object] = {"quick": args.quick}
     print("in-process paper-line ...", file=sys.stderr)
     results.update(bench_in_process(20.0 if args.quick else 100.0))
-    sitl_duration = 5.0 if args.quick else 30.0
-    counts = (5,) if args.quick else (5, 10, 20)
+    # simulated seconds per fleet size (bigger fleets run slower: keep the wall time bounded)
+    plan = {5: 5.0} if args.quick else {5: 30.0, 10: 15.0, 20: 10.0}
     rtf: dict[str, float] = {}
-    for n in counts:
-        print(f"SITL lockstep, {n} vessels, {sitl_duration:g} s ...", file=sys.stderr)
-        rtf[str(n)] = bench_sitl(n, sitl_duration, 24560 + 200 * counts.index(n))
+    latency: dict[str, dict[str, float]] = {}
+    for k, (n, duration) in enumerate(plan.items()):
+        print(f"SITL lockstep, {n} vessels, {duration:g} s ...", file=sys.stderr)
+        status = bench_sitl(n, duration, 24560 + 200 * k)
+        rtf[str(n)] = float(status["real_time_factor"])
+        latency[str(n)] = {
+            "p50": status["step_latency_us_p50"],
+            "p99": status["step_latency_us_p99"],
+        }
     results["sitl_rtf"] = rtf
-    results["sitl_duration_s"] = sitl_duration
+    results["sitl_duration_s"] = {str(n): d for n, d in plan.items()}
+    results["step_latency_us"] = latency
     args.out.write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
     print(f"{'measure':40s} value")
     print(
@@ -110,7 +117,11 @@ def main() -> int:
         f"  (for {results['paper_line_duration_s']:g} s simulated)"
     )
     for n, value in rtf.items():
-        print(f"{'SITL lockstep real-time factor, ' + n + ' vessels':40s} {value:.1f}x")
+        lat = latency[n]
+        print(
+            f"{'SITL lockstep real-time factor, ' + n + ' vessels':40s} {value:.1f}x"
+            f"  (state-to-controls latency p50 {lat['p50']:.0f} µs, p99 {lat['p99']:.0f} µs)"
+        )
     print(f"written {args.out}")
     return 0
 
