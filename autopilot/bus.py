@@ -28,6 +28,7 @@ import struct
 import threading
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import zenoh
@@ -197,10 +198,13 @@ class FleetBus:
             self.session.close()
 
 
-def run_router(listen: tuple[str, ...], stop: threading.Event) -> None:
-    """A Zenoh router (no zenohd on PyPI/Debian: a router-mode session routes the same)."""
+def run_router(listen: tuple[str, ...], stop: threading.Event, ready: Callable[[], None]) -> None:
+    """A Zenoh router (no zenohd on PyPI/Debian: a router-mode session routes the same).
+
+    `ready()` is called once the router listens."""
     session = open_session(BusConfig(mode="router", listen=listen))
     try:
+        ready()
         stop.wait()
     finally:
         session.close()

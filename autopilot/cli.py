@@ -11,22 +11,24 @@ import sys
 import threading
 
 from autopilot.bus import ZENOH_PORT_BASE, BusConfig, FleetBus
-from autopilot.gains import PRESETS, gains_by_name
+from autopilot.gains import gains_by_name
 from autopilot.link import SimulatorLink
 from autopilot.vessel import AutopilotConfig, VesselAutopilot
-from vehicle_sim.cli_common import port_number, positive_float, run_main
+from vehicle_sim.cli_common import (
+    add_scenario_options,
+    port_number,
+    positive_float,
+    run_main,
+    scenario_from_args,
+)
 from vehicle_sim.errors import ConfigError
-from vehicle_sim.scenario import ControllerKind, controller_kind, load_scenario
 from vehicle_sim.sitl_protocol import SIM_PORT_BASE
 
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="asv-autopilot", description="Autopilot of one vessel.")
     p.add_argument("--id", type=int, required=True, help="vessel id (= MAVLink system id)")
-    p.add_argument("--scenario", default="paper-line", help="shipped scenario name or TOML path")
-    p.add_argument("--gains", default="default", choices=sorted(PRESETS))
-    p.add_argument("--controller", choices=[k.value for k in ControllerKind])
-    p.add_argument("--dt", type=positive_float, default=0.01, help="control step s (0.01)")
+    add_scenario_options(p, duration=False)
     p.add_argument("--host", default="127.0.0.1", help="simulator address (127.0.0.1)")
     p.add_argument("--sim-port-base", type=port_number, default=SIM_PORT_BASE)
     p.add_argument("--realtime", action="store_true", help="simulator in real-time mode")
@@ -62,9 +64,7 @@ def _main(argv: list[str] | None) -> int:
     args = parser().parse_args(argv)
     _no_wakeup_preemption()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    scenario = load_scenario(args.scenario)
-    if args.controller:
-        scenario = scenario.with_controller(controller_kind(args.controller))
+    scenario = scenario_from_args(args)
     if args.id not in scenario.index:
         raise ConfigError(f"vessel {args.id} is not in scenario {scenario.name}")
     index = scenario.index[args.id]

@@ -25,8 +25,7 @@ def _main(argv: list[str] | None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    print(f"READY {' '.join(listen)}", flush=True)
-    run_router(listen, stop)
+    run_router(listen, stop, lambda: print(f"READY {' '.join(listen)}", flush=True))
     return 0
 
 

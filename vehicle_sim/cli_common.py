@@ -9,7 +9,15 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from autopilot.gains import PRESETS
 from vehicle_sim.errors import ConfigError
+from vehicle_sim.scenario import (
+    ControllerKind,
+    Scenario,
+    controller_kind,
+    load_scenario,
+    shipped_scenarios,
+)
 
 
 def _non_negative(text: str, allow_zero: bool) -> float:
@@ -59,3 +67,33 @@ def run_main(prog: str, main: Callable[[], int]) -> int:
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
         return 130
+
+
+def add_scenario_options(
+    p: argparse.ArgumentParser, *, duration: bool = True, laws: bool = True
+) -> None:
+    """--scenario, --dt and (optionally) --duration, --gains, --controller: the options
+    that every process of a run must agree on."""
+    p.add_argument(
+        "--scenario",
+        default="paper-line",
+        help=f"a shipped scenario ({', '.join(shipped_scenarios())}) or a path to a TOML file",
+    )
+    if duration:
+        p.add_argument("--duration", type=positive_float, default=100.0, help="simulated s (100)")
+    p.add_argument("--dt", type=positive_float, default=0.01, help="step in s (0.01)")
+    if laws:
+        p.add_argument("--gains", default="default", choices=sorted(PRESETS), help="(default)")
+        p.add_argument(
+            "--controller",
+            choices=[k.value for k in ControllerKind],
+            help="override every follower's controller",
+        )
+
+
+def scenario_from_args(args: argparse.Namespace) -> Scenario:
+    """The scenario named by --scenario, with --controller applied if given."""
+    scenario = load_scenario(args.scenario)
+    if getattr(args, "controller", None):
+        scenario = scenario.with_controller(controller_kind(args.controller))
+    return scenario

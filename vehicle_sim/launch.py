@@ -24,16 +24,18 @@ from typing import IO
 from tqdm import tqdm
 
 from autopilot.bus import ZENOH_PORT_BASE
-from autopilot.gains import PRESETS
-from vehicle_sim.cli_common import output_dir, port_number, positive_float, run_main
+from vehicle_sim.cli_common import (
+    add_scenario_options,
+    output_dir,
+    port_number,
+    positive_float,
+    run_main,
+    scenario_from_args,
+)
 from vehicle_sim.errors import ConfigError
 from vehicle_sim.run_output import fleet_metrics, read_trajectories_csv, write_metrics_json
 from vehicle_sim.scenario import (
-    ControllerKind,
     Scenario,
-    controller_kind,
-    load_scenario,
-    shipped_scenarios,
 )
 from vehicle_sim.sitl_protocol import SIM_PORT_BASE
 
@@ -45,15 +47,7 @@ def parser() -> argparse.ArgumentParser:
         prog="asv-sitl",
         description="Run a formation as a SITL stack: simulator + an autopilot per vessel.",
     )
-    p.add_argument(
-        "--scenario",
-        default="paper-line",
-        help=f"a shipped scenario ({', '.join(shipped_scenarios())}) or a TOML path",
-    )
-    p.add_argument("--duration", type=positive_float, default=100.0, help="simulated s (100)")
-    p.add_argument("--dt", type=positive_float, default=0.01, help="step s (0.01)")
-    p.add_argument("--gains", default="default", choices=sorted(PRESETS))
-    p.add_argument("--controller", choices=[k.value for k in ControllerKind])
+    add_scenario_options(p)
     p.add_argument("--out", type=Path, default=None, help="run directory (runs/sitl-<scenario>)")
     p.add_argument("--realtime", action="store_true", help="real-time clock instead of lockstep")
     p.add_argument("--speed", type=positive_float, default=1.0, help="real-time speed-up (1)")
@@ -76,6 +70,8 @@ class Stack:
     def __init__(self, out: Path) -> None:
         self.out = out
         self.children: list[tuple[str, subprocess.Popen[str]]] = []
+        self.lines: dict[str, list[str]] = {}  # stdout lines of the piped children
+        self.events: dict[str, threading.Event] = {}
         self._logs: list[IO[str]] = []
 
     def start(
@@ -126,11 +122,27 @@ def _read_lines(stream: IO[str], lines: list[str], event: threading.Event) -> No
     event.set()
 
 
+def _wait_ready(stack: Stack, name: str, proc: subprocess.Popen[str]) -> None:
+    """Follow proc's stdout lines (into stack.lines[name]) until it says READY."""
+    lines: list[str] = []
+    event = threading.Event()
+    assert proc.stdout is not None
+    threading.Thread(target=_read_lines, args=(proc.stdout, lines, event), daemon=True).start()
+    stack.lines[name], stack.events[name] = lines, event
+    deadline = time.monotonic() + READY_TIMEOUT_S
+    while not any(line.startswith("READY") for line in lines):
+        if (failure := stack.failed()) or proc.poll() is not None:
+            who, line = failure or (name, "exited")
+            raise ConfigError(f"{who} failed to start: {line}")
+        if time.monotonic() > deadline:
+            raise ConfigError(f"{name} did not become ready in {READY_TIMEOUT_S:g} s")
+        event.wait(0.1)
+        event.clear()
+
+
 def _main(argv: list[str] | None) -> int:
     args = parser().parse_args(argv)
-    scenario = load_scenario(args.scenario)
-    if args.controller:
-        scenario = scenario.with_controller(controller_kind(args.controller))
+    scenario = scenario_from_args(args)
     out = output_dir(args.out or Path("runs") / f"sitl-{scenario.name}").resolve()
     common = ["--scenario", args.scenario, "--dt", str(args.dt)]
     stack = Stack(out)
@@ -161,22 +173,13 @@ def _run(
         ],
         pipe_stdout=True,
     )
-    lines: list[str] = []
-    event = threading.Event()
-    assert sim.stdout is not None
-    threading.Thread(target=_read_lines, args=(sim.stdout, lines, event), daemon=True).start()
-    deadline = time.monotonic() + READY_TIMEOUT_S
-    while not any(line.startswith("READY") for line in lines):
-        if (failure := stack.failed()) or sim.poll() is not None:
-            name, line = failure or ("sim", "exited")
-            raise ConfigError(f"{name} failed to start: {line}")
-        if time.monotonic() > deadline:
-            raise ConfigError("the simulator did not become ready")
-        event.wait(0.1)
-        event.clear()
+    _wait_ready(stack, "sim", sim)
     zenoh: list[str] = ["--zenoh-port-base", str(args.zenoh_port_base)]
     if args.zenoh_router:
-        stack.start("router", "autopilot.router_cli", ["--listen", args.zenoh_router])
+        router = stack.start(
+            "router", "autopilot.router_cli", ["--listen", args.zenoh_router], pipe_stdout=True
+        )
+        _wait_ready(stack, "router", router)
         zenoh = [
             "--zenoh-mode",
             "client",
@@ -213,9 +216,9 @@ def _run(
         if failure := stack.failed():
             bar.close()
             raise ConfigError(f"{failure[0]} failed: {failure[1]}")
-        event.wait(0.2)
-        event.clear()
-        progress = [line for line in lines[-5:] if line.startswith("PROGRESS")]
+        stack.events["sim"].wait(0.2)
+        stack.events["sim"].clear()
+        progress = [line for line in stack.lines["sim"][-5:] if line.startswith("PROGRESS")]
         if progress:
             k = int(progress[-1].split()[1])
             bar.update(k - shown)

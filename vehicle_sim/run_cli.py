@@ -10,12 +10,17 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from autopilot.gains import PRESETS, gains_by_name
+from autopilot.gains import gains_by_name
 from vehicle_sim import figures
-from vehicle_sim.cli_common import non_negative_float, output_dir, positive_float, run_main
+from vehicle_sim.cli_common import (
+    add_scenario_options,
+    non_negative_float,
+    output_dir,
+    run_main,
+    scenario_from_args,
+)
 from vehicle_sim.inprocess import MeasurementNoise, run
 from vehicle_sim.run_output import fleet_metrics, write_metrics_json, write_trajectories_csv
-from vehicle_sim.scenario import ControllerKind, controller_kind, load_scenario, shipped_scenarios
 
 
 def parser() -> argparse.ArgumentParser:
@@ -23,21 +28,7 @@ def parser() -> argparse.ArgumentParser:
         prog="asv-run",
         description="Run a scenario in one process; write metrics, trajectories, figures.",
     )
-    p.add_argument(
-        "--scenario",
-        default="paper-line",
-        help=f"a shipped scenario ({', '.join(shipped_scenarios())}) or a path to a TOML file",
-    )
-    p.add_argument("--duration", type=positive_float, default=100.0, help="simulated seconds (100)")
-    p.add_argument("--dt", type=positive_float, default=0.01, help="step in seconds (0.01)")
-    p.add_argument(
-        "--gains", default="default", choices=sorted(PRESETS), help="gain preset (default)"
-    )
-    p.add_argument(
-        "--controller",
-        choices=[k.value for k in ControllerKind],
-        help="override every follower's controller",
-    )
+    add_scenario_options(p)
     p.add_argument(
         "--noise-rho-m",
         type=non_negative_float,
@@ -59,9 +50,7 @@ def parser() -> argparse.ArgumentParser:
 
 def _main(argv: list[str] | None) -> int:
     args = parser().parse_args(argv)
-    scenario = load_scenario(args.scenario)
-    if args.controller:
-        scenario = scenario.with_controller(controller_kind(args.controller))
+    scenario = scenario_from_args(args)
     gains = gains_by_name(args.gains)
     out = output_dir(args.out or Path("runs") / scenario.name)
     steps = round(args.duration / args.dt) + 1

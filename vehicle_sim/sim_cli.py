@@ -11,9 +11,15 @@ from pathlib import Path
 
 import numpy as np
 
-from vehicle_sim.cli_common import output_dir, port_number, positive_float, run_main
+from vehicle_sim.cli_common import (
+    add_scenario_options,
+    output_dir,
+    port_number,
+    positive_float,
+    run_main,
+    scenario_from_args,
+)
 from vehicle_sim.run_output import write_trajectories_csv
-from vehicle_sim.scenario import load_scenario
 from vehicle_sim.sim_link import SimLink
 from vehicle_sim.simulator import ClockConfig, Simulator
 from vehicle_sim.sitl_protocol import SIM_PORT_BASE
@@ -21,9 +27,7 @@ from vehicle_sim.sitl_protocol import SIM_PORT_BASE
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="asv-sim", description="SITL simulator for a formation.")
-    p.add_argument("--scenario", default="paper-line", help="shipped scenario name or TOML path")
-    p.add_argument("--duration", type=positive_float, default=100.0, help="simulated s (100)")
-    p.add_argument("--dt", type=positive_float, default=0.01, help="step s (0.01)")
+    add_scenario_options(p, laws=False)
     p.add_argument("--host", default="127.0.0.1", help="address to bind (127.0.0.1)")
     p.add_argument(
         "--port-base",
@@ -55,7 +59,7 @@ def _percentile(values: list[float], q: float) -> float | None:
 def _main(argv: list[str] | None) -> int:
     args = parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    scenario = load_scenario(args.scenario)
+    scenario = scenario_from_args(args)
     out = output_dir(args.out)
     clock = ClockConfig(
         dt_s=args.dt,
