@@ -77,12 +77,6 @@ class RunRecord:
         )
 
 
-def leader_positions(scenario: Scenario, fleet: FleetControl, states: FloatArray) -> FloatArray:
-    """(F, 2) positions of each follower's leader taken from all vessels' states (N, 6)."""
-    rows = [scenario.index[v.leader] for v in fleet.followers if v.leader is not None]
-    return states[rows, :2]
-
-
 def run(
     scenario: Scenario,
     gains: FormationGains,

@@ -132,7 +132,8 @@ class ActuatorLimits:
 
 # The force terms are scalar functions compiled by numba, called per vessel from the
 # compiled integrator (vehicle_sim.dynamics) and controller (autopilot.formation_controller),
-# and through the array functions below from plain Python: one implementation of each term.
+# and (damping, τ_w) through the array functions below from plain Python: one
+# implementation of each term.
 
 
 @njit(cache=True)
@@ -184,34 +185,19 @@ def disturbance_force(t_s: float) -> tuple[float, float, float]:
 
 
 @njit(cache=True)
-def _per_vessel(kind: int, p: ModelParams, nu: FloatArray) -> FloatArray:
-    out = np.empty((nu.shape[0], 5 if kind == 0 else 3))
+def _damping_per_vessel(p: ModelParams, nu: FloatArray) -> FloatArray:
+    out = np.empty((nu.shape[0], 5))
     for i in range(nu.shape[0]):
-        u, v, r = nu[i, 0], nu[i, 1], nu[i, 2]
-        if kind == 0:
-            d = damping_terms(p, u, v, r)
-            for j in range(5):
-                out[i, j] = d[j]
-        else:
-            f = hull_force(p, u, v, r) if kind == 1 else unmodelled_force(u, v, r)
-            out[i, 0], out[i, 1], out[i, 2] = f
+        d = damping_terms(p, nu[i, 0], nu[i, 1], nu[i, 2])
+        for j in range(5):
+            out[i, j] = d[j]
     return out
 
 
 def damping(model: VesselModel, nu: FloatArray) -> tuple[FloatArray, ...]:
     """(d11, d22, d23, d32, d33) of D(ν), each of shape (N,), for ν of shape (N, 3)."""
-    d = _per_vessel(0, model.params, np.ascontiguousarray(nu, dtype=float))
+    d = _damping_per_vessel(model.params, np.ascontiguousarray(nu, dtype=float))
     return tuple(d[:, j] for j in range(5))
-
-
-def coriolis_damping_forces(model: VesselModel, nu: FloatArray) -> FloatArray:
-    """C(ν)ν + D(ν)ν of (2), shape (N, 3)."""
-    return _per_vessel(1, model.params, np.ascontiguousarray(nu, dtype=float))
-
-
-def unmodelled_dynamics(nu: FloatArray) -> FloatArray:
-    """g(ν) of Section V, shape (N, 3)."""
-    return _per_vessel(2, DO_PAN.params, np.ascontiguousarray(nu, dtype=float))
 
 
 def environmental_disturbance(t_s: float) -> FloatArray:

@@ -97,10 +97,6 @@ class LinkStats:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
         return first
 
-    @property
-    def rejected_total(self) -> int:
-        return sum(self.rejected.values())
-
 
 def encode_state(codec: mavlink.MAVLink, frame: StateFrame) -> bytes:
     x, y, psi, u, v, r = (float(a) for a in frame.state)
