@@ -48,6 +48,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--connect-timeout", type=positive_float, default=30.0, help="s to wait for autopilots (30)"
     )
+    p.add_argument(
+        "--wait-armed",
+        action="store_true",
+        help="start only once every autopilot is armed (by the ground station)",
+    )
     p.add_argument("--out", type=Path, default=Path("runs/sim"), help="directory for outputs")
     return p
 
@@ -68,6 +73,7 @@ def _main(argv: list[str] | None) -> int:
         speed=args.speed,
         autopilot_timeout_s=args.autopilot_timeout,
         connect_timeout_s=args.connect_timeout,
+        wait_armed=args.wait_armed,
     )
     ids = [v.id for v in scenario.vessels]
     link = SimLink(args.host, args.port_base, ids, scenario.limits)

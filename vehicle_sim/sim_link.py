@@ -75,6 +75,7 @@ class SimLink:
         self.peers: list[tuple[str, int] | None] = [None] * len(vessel_ids)
         self.stats = [LinkStats() for _ in vessel_ids]
         self.modes: list[int | None] = [None] * len(vessel_ids)  # custom_mode of the last HEARTBEAT
+        self.armed = [False] * len(vessel_ids)  # SAFETY_ARMED in the last HEARTBEAT
 
     @property
     def ports(self) -> list[int]:
@@ -133,6 +134,7 @@ class SimLink:
             kind = msg.get_type()
             if kind == "HEARTBEAT":
                 self.peers[index] = addr
+                self.armed[index] = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
                 if msg.custom_mode != self.modes[index]:
                     self.modes[index] = msg.custom_mode
                     log.info("vessel %d: mode %d", self.vessel_ids[index], msg.custom_mode)

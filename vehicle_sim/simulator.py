@@ -36,6 +36,7 @@ class ClockConfig:
     speed: float = 1.0  # real-time mode: simulated seconds per wall second
     autopilot_timeout_s: float = 1.0
     connect_timeout_s: float = 30.0
+    wait_armed: bool = False  # step 0 only once every autopilot's HEARTBEAT says armed
 
 
 @dataclass
@@ -76,12 +77,17 @@ class Simulator:
         self.rejoining = [False] * n
         self.result = SimResult(np.zeros(0), self.states[:0], self.tau[:0])
 
+    def _ready(self, i: int) -> bool:
+        return self.link.peers[i] is not None and (self.link.armed[i] or not self.clock.wait_armed)
+
     def wait_for_autopilots(self) -> list[int]:
-        """Wait until every vessel's autopilot said hello (or the connect timeout); the missing."""
+        """Wait until every vessel's autopilot said hello (and, with `wait_armed`, was armed
+        by the ground station), or the connect timeout; the vessels still missing."""
         deadline = time.monotonic() + self.clock.connect_timeout_s
-        while any(p is None for p in self.link.peers) and time.monotonic() < deadline:
+        n = len(self.ids)
+        while not all(self._ready(i) for i in range(n)) and time.monotonic() < deadline:
             self.link.poll(min(0.1, deadline - time.monotonic()))
-        missing = [self.ids[i] for i, p in enumerate(self.link.peers) if p is None]
+        missing = [self.ids[i] for i in range(n) if not self._ready(i)]
         for i, p in enumerate(self.link.peers):
             self.silent[i] = p is None
         if missing:
