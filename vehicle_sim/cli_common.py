@@ -49,6 +49,24 @@ def port_number(text: str) -> int:
     return value
 
 
+def udp_address(text: str) -> tuple[str, int]:
+    """HOST:PORT, e.g. 127.0.0.1:14550."""
+    host, sep, port = text.rpartition(":")
+    if not sep or not host:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
+    return host, port_number(port)
+
+
+def finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+    return value
+
+
 def output_dir(path: Path) -> Path:
     try:
         path.mkdir(parents=True, exist_ok=True)
