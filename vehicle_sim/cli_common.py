@@ -21,11 +21,8 @@ from vehicle_sim.scenario import (
 
 
 def _non_negative(text: str, allow_zero: bool) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
+    value = finite_float(text)
+    if value < 0 or (value == 0 and not allow_zero):
         bound = ">= 0" if allow_zero else "> 0"
         raise argparse.ArgumentTypeError(f"must be a finite number {bound}, got {text!r}")
     return value
