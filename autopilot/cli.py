@@ -12,17 +12,20 @@ import threading
 
 from autopilot.bus import ZENOH_PORT_BASE, BusConfig, FleetBus
 from autopilot.gains import gains_by_name
-from autopilot.link import SimulatorLink
+from autopilot.link import GCS_ADDRESS, GCS_PORT_BASE, GroundLink, SimulatorLink
+from autopilot.vehicle_interface import GeoOrigin
 from autopilot.vessel import AutopilotConfig, VesselAutopilot
 from vehicle_sim.cli_common import (
     add_scenario_options,
+    finite_float,
     port_number,
     positive_float,
     run_main,
     scenario_from_args,
+    udp_address,
 )
 from vehicle_sim.errors import ConfigError
-from vehicle_sim.sitl_protocol import SIM_PORT_BASE
+from vehicle_sim.sitl_protocol import AUTOPILOT_COMPONENT_ID, SIM_PORT_BASE, new_codec
 
 
 def parser() -> argparse.ArgumentParser:
@@ -48,6 +51,24 @@ def parser() -> argparse.ArgumentParser:
         action="append",
         help="Zenoh endpoint to connect to (default: the leader's listener)",
     )
+    p.add_argument(
+        "--gcs-port-base",
+        type=port_number,
+        default=GCS_PORT_BASE,
+        help=f"ground-station link of vessel i on 127.0.0.1:gcs-port-base + i ({GCS_PORT_BASE})",
+    )
+    p.add_argument(
+        "--gcs-address",
+        default=f"{GCS_ADDRESS[0]}:{GCS_ADDRESS[1]}",
+        help="where to send telemetry, HOST:PORT or 'none' (127.0.0.1:14550)",
+    )
+    p.add_argument(
+        "--armed-at-start",
+        action="store_true",
+        help="boot armed (ArduPilot's ARMING_REQUIRE=0); default: disarmed until a GCS arms",
+    )
+    p.add_argument("--origin-lat", type=finite_float, default=GeoOrigin().latitude_deg)
+    p.add_argument("--origin-lon", type=finite_float, default=GeoOrigin().longitude_deg)
     return p
 
 
@@ -58,6 +79,13 @@ def _no_wakeup_preemption() -> None:
     if hasattr(os, "sched_setscheduler"):
         with contextlib.suppress(OSError):
             os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+
+
+def _address(text: str) -> tuple[str, int]:
+    try:
+        return udp_address(text)
+    except argparse.ArgumentTypeError as exc:
+        raise ConfigError(f"--gcs-address: {exc}") from None
 
 
 def _main(argv: list[str] | None) -> int:
@@ -81,39 +109,64 @@ def _main(argv: list[str] | None) -> int:
     connect = args.zenoh_connect or (
         [endpoint(scenario.index[spec.leader])] if spec.leader is not None else []
     )
+    gcs_address = None if args.gcs_address == "none" else _address(args.gcs_address)
+    try:
+        origin = GeoOrigin(args.origin_lat, args.origin_lon)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    ground = GroundLink(
+        "127.0.0.1",
+        args.gcs_port_base + index,
+        gcs_address,
+        new_codec(args.id, AUTOPILOT_COMPONENT_ID),
+    )
     bus = FleetBus(args.id, spec.leader, BusConfig(args.zenoh_mode, tuple(listen), tuple(connect)))
     link = SimulatorLink(
         args.host, args.sim_port_base + index, args.id, scenario.limits, not args.realtime
     )
     config = AutopilotConfig(
-        dt_s=args.dt, lockstep=not args.realtime, leader_timeout_s=args.leader_timeout
+        dt_s=args.dt,
+        lockstep=not args.realtime,
+        leader_timeout_s=args.leader_timeout,
+        armed_at_start=args.armed_at_start,
+        origin=origin,
     )
-    autopilot = VesselAutopilot(scenario, args.id, gains_by_name(args.gains), config, link, bus)
+    autopilot = VesselAutopilot(
+        scenario, args.id, gains_by_name(args.gains), config, link, bus, ground
+    )
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     logging.getLogger("asv-autopilot").info(
-        "vessel %d (%s) up: simulator %s:%d, zenoh listen %s",
+        "vessel %d (%s) up: simulator %s:%d, ground station link 127.0.0.1:%d (telemetry to %s), "
+        "zenoh listen %s",
         args.id,
         f"follower of {spec.leader}" if spec.leader is not None else "leader",
         args.host,
         args.sim_port_base + index,
+        ground.port,
+        args.gcs_address,
         listen,
     )
     try:
         autopilot.run(stop.is_set)
     finally:
         link.close()
+        ground.close()
         bus.close()
         logging.getLogger("asv-autopilot").info(
             "vessel %d down after %d steps: %d resets, %d failsafes, %d stale measurements, "
-            "link rejected %s",
+            "%d ground-station failsafes; simulator link rejected %s; ground link ignored %s; "
+            "requests refused %s",
             args.id,
             autopilot.steps,
             autopilot.resets,
             autopilot.failsafes,
             autopilot.stale_measurements,
+            autopilot.gcs_failsafes,
             link.stats.rejected,
+            ground.stats.rejected,
+            autopilot.refused,
         )
     return 0
 

@@ -1,18 +1,28 @@
-"""The autopilot's MAVLink link to the simulator: one UDP socket on 127.0.0.1.
+"""The autopilot's MAVLink links: to the simulator and to ground stations.
 
-Receives ODOMETRY (the vessel's state at a simulator step) and answers with
-HIL_ACTUATOR_CONTROLS; sends a HEARTBEAT at 1 Hz, which is also how the
-simulator learns where this autopilot is. Anything else is counted and logged
-once per reason: a datagram that is not MAVLink, a message from another system
-than the simulator, an unexpected type, non-finite values.
+`SimulatorLink`, one UDP socket on 127.0.0.1: receives ODOMETRY (the vessel's
+state at a simulator step) and answers with HIL_ACTUATOR_CONTROLS; sends a
+HEARTBEAT at 1 Hz, which is also how the simulator learns where this autopilot
+is. Anything else is counted and logged once per reason: a datagram that is not
+MAVLink, a message from another system than the simulator, an unexpected type,
+non-finite values.
+
+`GroundLink`, one UDP socket bound to 127.0.0.1:(GCS_PORT_BASE + index): sends the
+vessel's telemetry to the ground-station address (127.0.0.1:14550, the GCS
+convention) and to every address that sent it a valid MAVLink packet in the last
+PEER_EXPIRY_S seconds, so a GCS can also connect to the vessel's port
+(`mavproxy.py --master=udpout:127.0.0.1:14560`). What it receives goes to
+`autopilot.vehicle_interface`.
 """
 
 from __future__ import annotations
 
 import logging
 import socket
+import time
 
 from vehicle_sim.model import ActuatorLimits
+from vehicle_sim.sim_link import MAX_DATAGRAM, bind_udp
 from vehicle_sim.sitl_protocol import (
     AUTOPILOT_COMPONENT_ID,
     SIM_SYSTEM_ID,
@@ -30,6 +40,9 @@ from vehicle_sim.sitl_protocol import (
 )
 
 log = logging.getLogger("asv-autopilot.link")
+GCS_PORT_BASE = 14560  # vessel at index i of the scenario: GCS_PORT_BASE + i
+GCS_ADDRESS = ("127.0.0.1", 14550)  # where ground stations listen by convention
+PEER_EXPIRY_S = 10.0
 
 
 class SimulatorLink:
@@ -108,3 +121,72 @@ class SimulatorLink:
                 except ProtocolError as exc:
                     self._reject(str(exc))
         return state
+
+
+class GroundLink:
+    """The vessel's ground-station link (see the module docstring)."""
+
+    def __init__(
+        self,
+        host: str,
+        port: int,
+        gcs_address: tuple[str, int] | None,
+        codec: mavlink.MAVLink,
+    ) -> None:
+        self.sock = bind_udp(host, port, "the ground-station link")
+        self.gcs_address = gcs_address
+        self.codec = codec
+        self._parser = new_codec(codec.srcSystem, codec.srcComponent)
+        self.peers: dict[tuple[str, int], float] = {}  # address -> monotonic s last heard
+        self.stats = LinkStats()
+
+    @property
+    def port(self) -> int:
+        return self.sock.getsockname()[1]
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def _reject(self, reason: str) -> None:
+        if self.stats.reject(reason):
+            log.warning("ground-station link: ignoring %s (logged once)", reason)
+
+    def receive(self) -> list[tuple[mavlink.MAVLink_message, tuple[str, int]]]:
+        """Every valid MAVLink message queued on the socket (non-blocking), with its sender."""
+        out = []
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(MAX_DATAGRAM)
+            except (BlockingIOError, InterruptedError):
+                return out
+            except OSError as exc:
+                log.debug("receive failed: %s", exc)
+                return out
+            self.stats.received += 1
+            messages = parse_datagram(self._parser, data)
+            if not messages:
+                self._reject("datagram that is not MAVLink")
+            for msg in messages:
+                if msg is None or isinstance(msg, mavlink.MAVLink_bad_data):
+                    self._reject("datagram that is not MAVLink")
+                    continue
+                self.peers[addr] = time.monotonic()
+                out.append((msg, addr))
+
+    def send(self, data: bytes) -> None:
+        """To the ground-station address and every live peer."""
+        now = time.monotonic()
+        for addr, heard in list(self.peers.items()):
+            if now - heard > PEER_EXPIRY_S:
+                del self.peers[addr]
+        targets = set(self.peers)
+        if self.gcs_address is not None:
+            targets.add(self.gcs_address)
+        for addr in targets:
+            self.send_to(data, addr)
+
+    def send_to(self, data: bytes, addr: tuple[str, int]) -> None:
+        try:
+            self.sock.sendto(data, addr)
+        except OSError as exc:  # e.g. ECONNREFUSED for an earlier datagram: nobody listens
+            log.debug("send to %s failed: %s", addr, exc)

@@ -1,44 +1,56 @@
-"""One vessel's autopilot: its controller, its modes and its leader-lost failsafe.
+"""One vessel's autopilot: its controller, its modes, its failsafes and its
+ground-station interface.
 
-The loop is written against two small interfaces, the simulator link and the
-fleet bus, so that tests can drive it with in-memory fakes; the process
-(`autopilot.cli`) gives it the real UDP link and Zenoh bus.
+The loop is written against small interfaces, the simulator link, the fleet bus
+and the ground-station link, so that tests can drive it with in-memory fakes;
+the process (`autopilot.cli`) gives it the real UDP links and Zenoh bus.
 
-Modes (custom_mode of the HEARTBEAT):
-  LEADER_PATH (3)  a formation leader following its path;
-  FORMATION   (2)  a follower with its formation law on;
-  FAILSAFE    (4)  a follower whose leader is lost: zero thrust (the hull drifts
-                   to a stop, as ArduPilot Rover's HOLD on a boat) until the
-                   leader's positions return; then its controller restarts clean.
-A simulator whose time goes backwards or whose reset counter changes is a
-restarted simulator: the controller restarts clean too.
+Modes (`autopilot.modes`, the custom_mode of the HEARTBEAT): a vessel boots
+DISARMED (zero thrust) in its natural mode, LEADER_PATH for a leader, FORMATION
+for a follower, and moves once a ground station arms it (or `armed_at_start`,
+ArduPilot's ARMING_REQUIRE = 0). HOLD gives zero thrust. FAILSAFE: a follower in
+FORMATION whose leader is lost (liveliness token gone, or no position for
+`leader_timeout_s`) gets zero thrust until the leader's positions return, then
+FORMATION again. The controller restarts clean whenever it starts acting again
+(armed, out of HOLD or FAILSAFE) and when the simulator's time goes backwards or
+its reset counter changes (a restarted simulator). Ground station silent for
+GCS_FS_TIMEOUT after it was heard: GCS_FS_ACTION (0 continue, 1 HOLD).
 """
 
 from __future__ import annotations
 
-import enum
 import logging
 import time
+from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
 
 from autopilot.bus import LeaderSample
-from autopilot.fleet import FleetControl
+from autopilot.fleet import FleetControl, FleetStep
 from autopilot.gains import FormationGains
+from autopilot.modes import Mode
+from autopilot.params import GCS_FS_HOLD, ParamTable, VesselSettings
+from autopilot.vehicle_interface import (
+    ArmRequest,
+    GeoOrigin,
+    ModeRequest,
+    NotForUs,
+    ParamListRequest,
+    ParamReadRequest,
+    ParamSetRequest,
+    Refusal,
+    Telemetry,
+    VehicleInterface,
+    decode_request,
+)
 from vehicle_sim.scenario import Scenario
-from vehicle_sim.sitl_protocol import ActuatorFrame, StateFrame
+from vehicle_sim.sitl_protocol import ActuatorFrame, LinkStats, StateFrame, mavlink
 
 log = logging.getLogger("asv-autopilot")
-
-
-class Mode(enum.IntEnum):
-    STANDBY = 0
-    FORMATION = 2
-    LEADER_PATH = 3
-    FAILSAFE = 4
+ACTIVE_MODES = (Mode.FORMATION, Mode.LEADER_PATH)
 
 
 class Link(Protocol):
@@ -46,6 +58,15 @@ class Link(Protocol):
     def send_actuators(self, frame: ActuatorFrame) -> None: ...
     def send_heartbeat(self, armed: bool, custom_mode: int = 0) -> None: ...
     def send_statustext(self, text: str) -> None: ...
+
+
+class Ground(Protocol):
+    codec: mavlink.MAVLink
+    stats: LinkStats
+
+    def receive(self) -> list[tuple[mavlink.MAVLink_message, tuple[str, int]]]: ...
+    def send(self, data: bytes) -> None: ...
+    def send_to(self, data: bytes, addr: tuple[str, int]) -> None: ...
 
 
 class Bus(Protocol):
@@ -67,6 +88,10 @@ class AutopilotConfig:
     leader_timeout_s: float = 1.0  # wall s without leader positions before the failsafe
     lockstep_wait_s: float = 0.2  # wall s to wait for the leader's sample of step k − 1
     heartbeat_period_s: float = 1.0
+    telemetry_period_s: float = 0.1  # ATTITUDE, positions, NAMED_VALUE_FLOAT (wall s)
+    armed_at_start: bool = False
+    origin: GeoOrigin = field(default_factory=GeoOrigin)
+    params_per_service: int = 5  # PARAM_VALUE stream pacing: at most this many per loop
 
 
 class VesselAutopilot:
@@ -78,29 +103,69 @@ class VesselAutopilot:
         config: AutopilotConfig,
         link: Link,
         bus: Bus,
+        ground: Ground | None = None,
     ) -> None:
+        self.scenario = scenario
         self.spec = scenario.vessel(vessel_id)
         self.config = config
         self.link = link
         self.bus = bus
+        self.ground = ground
         self.fleet = FleetControl(scenario, (self.spec,), gains)
         self.fleet.warm_up(config.dt_s)  # before the first HEARTBEAT: step 0 must be fast
-        self.armed = True
-        self.mode = Mode.FORMATION if self.spec.is_follower else Mode.LEADER_PATH
+        self.settings = VesselSettings(
+            system_id=vessel_id,
+            gains=gains,
+            limits=scenario.limits,
+            range_m=self.spec.range_m if self.spec.is_follower else None,
+            bearing_rad=self.spec.bearing_rad if self.spec.is_follower else None,
+            leader_id=self.spec.leader,
+        )
+        self.params = ParamTable(self.settings, scenario.limits)
+        self.interface = (
+            VehicleInterface(ground.codec, config.origin, self.params) if ground else None
+        )
+        self.armed = config.armed_at_start
+        self.natural_mode = Mode.FORMATION if self.spec.is_follower else Mode.LEADER_PATH
+        self.mode = self.natural_mode
         self.last_time_usec: int | None = None
         self.reset_counter: int | None = None
+        self.last_state: np.ndarray | None = None
+        self.last_step: FleetStep | None = None
         self.steps = 0
         self.resets = 0
         self.failsafes = 0
         self.stale_measurements = 0
+        self.gcs_failsafes = 0
+        self.refused: dict[str, int] = {}  # ground-station requests refused, by reason
         self._dt_us = round(config.dt_s * 1e6)
         self._last_heartbeat = 0.0
+        self._last_telemetry = 0.0
+        self._controller_clean = True  # the next controller step starts from a clean state
+        self._param_queue: deque[tuple[int, tuple[str, int]]] = deque()
+        self._gcs_heard: float | None = None  # monotonic s of the last GCS HEARTBEAT
+        self._gcs_lost = False
+
+    # --- events, modes --------------------------------------------------------------------
+
+    def _say(self, text: str, severity: int = mavlink.MAV_SEVERITY_WARNING) -> None:
+        self.link.send_statustext(text)
+        if self.ground is not None and self.interface is not None:
+            self.ground.send(self.interface.statustext(text, severity))
 
     def _set_mode(self, mode: Mode, why: str) -> None:
         if mode != self.mode:
             log.warning("vessel %d: %s -> %s (%s)", self.spec.id, self.mode.name, mode.name, why)
             self.mode = mode
-            self.link.send_statustext(f"{mode.name}: {why}")
+            self._say(f"{mode.name}: {why}")
+            self._last_heartbeat = 0.0
+            self.heartbeat_due()
+
+    def _set_armed(self, armed: bool) -> None:
+        if armed != self.armed:
+            self.armed = armed
+            log.warning("vessel %d: %s", self.spec.id, "ARMED" if armed else "DISARMED")
+            self._say("armed" if armed else "disarmed", mavlink.MAV_SEVERITY_INFO)
             self._last_heartbeat = 0.0
             self.heartbeat_due()
 
@@ -114,7 +179,128 @@ class VesselAutopilot:
         now = time.monotonic()
         if now - self._last_heartbeat >= self.config.heartbeat_period_s:
             self.link.send_heartbeat(self.armed, int(self.mode))
+            if self.ground is not None and self.interface is not None:
+                self.ground.send(self.interface.heartbeat(self.mode, self.armed))
+                self.ground.send(self.interface.sys_status())
             self._last_heartbeat = now
+
+    # --- the ground station ---------------------------------------------------------------
+
+    def _refuse(self, reason: str) -> None:
+        first = reason not in self.refused
+        self.refused[reason] = self.refused.get(reason, 0) + 1
+        if first:
+            log.warning("vessel %d: refused %s (logged once)", self.spec.id, reason)
+
+    def _mode_allowed(self, mode: int) -> bool:
+        return mode in (Mode.HOLD, self.natural_mode)
+
+    def _handle(self, msg: mavlink.MAVLink_message, addr: tuple[str, int]) -> None:
+        assert self.ground is not None and self.interface is not None
+        if msg.get_type() == "HEARTBEAT" and msg.type == mavlink.MAV_TYPE_GCS:
+            self._gcs_heard = time.monotonic()
+            if self._gcs_lost:
+                self._gcs_lost = False
+                self._say("ground station regained", mavlink.MAV_SEVERITY_INFO)
+        request = decode_request(msg, self.spec.id, self.ground.codec.srcComponent)
+        reply = self.interface
+        if isinstance(request, NotForUs):
+            if self.ground.stats.reject(request.reason):
+                log.info("vessel %d: ignoring %s (logged once)", self.spec.id, request.reason)
+        elif isinstance(request, Refusal):
+            self._refuse(request.reason)
+            self.ground.send_to(reply.command_ack(request.command, request.result), addr)
+        elif isinstance(request, ArmRequest):
+            self._set_armed(request.arm)
+            self.ground.send_to(
+                reply.command_ack(request.command, mavlink.MAV_RESULT_ACCEPTED), addr
+            )
+        elif isinstance(request, ModeRequest):
+            if self._mode_allowed(request.mode):
+                self._set_mode(Mode(request.mode), "commanded by the ground station")
+                result = mavlink.MAV_RESULT_ACCEPTED
+            else:
+                self._refuse(f"mode {request.mode} for vessel {self.spec.id}")
+                result = mavlink.MAV_RESULT_DENIED
+            self.ground.send_to(reply.command_ack(request.command, result), addr)
+        elif isinstance(request, ParamListRequest):
+            self._param_queue.extend((i, addr) for i in range(len(self.params)))
+        elif isinstance(request, ParamReadRequest):
+            index = self.params.index(request.name) if request.index < 0 else request.index
+            if index is None or not 0 <= index < len(self.params):
+                self._refuse(f"read of unknown parameter {request.name!r}")
+            else:
+                self.ground.send_to(reply.param_value(self.settings, index), addr)
+        elif isinstance(request, ParamSetRequest):
+            self._set_param(request, addr)
+
+    def _set_param(self, request: ParamSetRequest, addr: tuple[str, int]) -> None:
+        assert self.ground is not None and self.interface is not None
+        result = self.params.set(self.settings, request.name, request.value)
+        index = self.params.index(request.name)
+        if not result.accepted:
+            self._refuse(result.reason)
+            self.ground.send_to(self.interface.statustext(f"refused: {result.reason}"), addr)
+        else:
+            self._apply(result.settings)
+            log.warning("vessel %d: %s = %g", self.spec.id, request.name, request.value)
+        if index is not None:  # PARAM_SET is always answered with the value in force
+            self.ground.send(self.interface.param_value(self.settings, index))
+
+    def _apply(self, new: VesselSettings) -> None:
+        """Put new settings in force without resetting the controller."""
+        old, self.settings = self.settings, new
+        if new.limits != old.limits:  # the controller saturates to (and PCH uses) the limits
+            fleet = FleetControl(replace(self.scenario, limits=new.limits), (self.spec,), new.gains)
+            fleet.formation_state = self.fleet.formation_state
+            fleet.leader_states = self.fleet.leader_states
+            fleet.s_c = self.fleet.s_c
+            self.fleet = fleet
+        elif new.gains != old.gains:
+            self.fleet.set_gains(new.gains)
+        if (new.range_m, new.bearing_rad) != (old.range_m, old.bearing_rad):
+            assert new.range_m is not None and new.bearing_rad is not None
+            self.fleet.set_command(0, new.range_m, new.bearing_rad)
+
+    def _ground_failsafe(self, now: float) -> None:
+        heard = self._gcs_heard
+        if heard is None or self._gcs_lost or now - heard < self.settings.gcs_failsafe_timeout_s:
+            return
+        self._gcs_lost = True
+        self.gcs_failsafes += 1
+        if self.settings.gcs_failsafe_action == GCS_FS_HOLD:
+            self._set_mode(Mode.HOLD, "ground station lost")
+        else:
+            self._say("ground station lost: continuing")
+
+    def service_ground(self) -> None:
+        """Answer what the ground stations sent, stream parameters, send telemetry."""
+        if self.ground is None or self.interface is None:
+            return
+        for msg, addr in self.ground.receive():
+            self._handle(msg, addr)
+        for _ in range(min(self.config.params_per_service, len(self._param_queue))):
+            index, addr = self._param_queue.popleft()
+            self.ground.send_to(self.interface.param_value(self.settings, index), addr)
+        now = time.monotonic()
+        self._ground_failsafe(now)
+        if self.last_state is None or now - self._last_telemetry < self.config.telemetry_period_s:
+            return
+        self._last_telemetry = now
+        t = Telemetry(self.last_time_usec or 0, self.last_state)
+        out = self.last_step.followers if self.last_step is not None else None
+        state = self.fleet.formation_state
+        if out is not None and state is not None:
+            t = replace(
+                t,
+                formation_error=out.s_e[0],
+                nn_output=out.nn_output[0],
+                varrho_hat=state.varrho_hat[0],
+            )
+        for data in self.interface.telemetry(t):
+            self.ground.send(data)
+
+    # --- the control step -----------------------------------------------------------------
 
     def _leader_position(self, time_usec: int) -> np.ndarray | None:
         """The leader's position for this step (step k − 1), or None: leader lost."""
@@ -145,39 +331,47 @@ class VesselAutopilot:
             dt = (t - self.last_time_usec) / 1e6  # frames lost in real-time mode: a longer step
         self.last_time_usec = t
         self.reset_counter = frame.reset_counter
+        self.last_state = frame.state
         own = frame.state[None, :]
         self.bus.publish_position(t, float(own[0, 0]), float(own[0, 1]))
-        tau = np.zeros(2)
-        if self.spec.is_follower:
-            leader_ne = self._leader_position(t)
-            if leader_ne is None:
-                if self.mode != Mode.FAILSAFE:
-                    self.failsafes += 1
-                    self._set_mode(Mode.FAILSAFE, f"leader {self.spec.leader} lost: zero thrust")
-            else:
+        leader_ne = np.zeros((0, 2))
+        if self.spec.is_follower and self.mode in (Mode.FORMATION, Mode.FAILSAFE):
+            position = self._leader_position(t)
+            if position is None and self.mode == Mode.FORMATION:
+                self.failsafes += 1
+                self._set_mode(Mode.FAILSAFE, f"leader {self.spec.leader} lost: zero thrust")
+            elif position is not None:
+                leader_ne = position
                 if self.mode == Mode.FAILSAFE:
-                    self._reset(f"leader {self.spec.leader} back")
                     self._set_mode(Mode.FORMATION, f"leader {self.spec.leader} regained")
-                tau = self.fleet.step(own, leader_ne, dt).tau[0]
+        tau = np.zeros(2)
+        if self.armed and self.mode in ACTIVE_MODES:
+            if self._controller_clean and self.steps > 0:
+                self._reset("controller starts acting")
+            self._controller_clean = False
+            self.last_step = self.fleet.step(own, leader_ne, dt)
+            tau = self.last_step.tau[0]
         else:
-            tau = self.fleet.step(own, np.zeros((0, 2)), dt).tau[0]
+            self._controller_clean = True
+            self.last_step = None
         self.steps += 1
         return ActuatorFrame(t, tau, self.armed)
 
     def run(self, should_stop: Callable[[], bool]) -> None:
-        """Serve the simulator until should_stop() is true.
+        """Serve the simulator and the ground stations until should_stop() is true.
 
         Until the first state arrives it publishes hello samples, and a follower
-        sends no HEARTBEAT (so the simulator does not start) before its leader's
-        samples reach it.
+        sends no HEARTBEAT to the simulator (so it does not start) before its
+        leader's samples reach it.
         """
         started = False
         while not should_stop():
+            self.service_ground()
             if not started:
                 self.bus.publish_hello(self.spec.north_m, self.spec.east_m)
             if started or not self.spec.is_follower or self.bus.poll_leader_heard():
                 self.heartbeat_due()
-            frame = self.link.receive_state(timeout_s=0.1 if not started else 0.5)
+            frame = self.link.receive_state(timeout_s=0.05)
             if frame is None:
                 continue
             started = True

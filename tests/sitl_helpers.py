@@ -93,16 +93,25 @@ def free_port_block(size: int, lo: int = 20000, hi: int = 60000, attempts: int =
 
 @dataclass(frozen=True)
 class Ports:
-    """Port plan of one test: UDP sim ports, TCP Zenoh ports, one spare TCP port."""
+    """Port plan of one test: UDP sim ports, TCP Zenoh ports, UDP ground-station links
+    of the vessels, the ground station's UDP port, one spare TCP port."""
 
     sim_base: int
     zenoh_base: int
+    gcs_base: int
+    gcs: int
     spare: int
 
 
 def port_plan(vessels: int) -> Ports:
-    base = free_port_block(2 * vessels + 1)
-    return Ports(sim_base=base, zenoh_base=base + vessels, spare=base + 2 * vessels)
+    base = free_port_block(3 * vessels + 2)
+    return Ports(
+        sim_base=base,
+        zenoh_base=base + vessels,
+        gcs_base=base + 2 * vessels,
+        gcs=base + 3 * vessels,
+        spare=base + 3 * vessels + 1,
+    )
 
 
 # --------------------------------------------------------------------------- logs
@@ -312,6 +321,9 @@ class SitlStack:
     def autopilot_args(
         self, vessel_id: int, sim_port_base: int, zenoh_port_base: int, extra: Sequence[str] = ()
     ) -> list[str]:
+        """Armed at start, ground-station links on the ports after the Zenoh ones (see
+        `port_plan`), telemetry to nobody unless `extra` says otherwise."""
+        n = len(load_scenario(self.scenario).vessels)
         return [
             "--scenario",
             self.scenario,
@@ -321,6 +333,11 @@ class SitlStack:
             str(sim_port_base),
             "--zenoh-port-base",
             str(zenoh_port_base),
+            "--gcs-port-base",
+            str(zenoh_port_base + n),
+            "--gcs-address",
+            "none",
+            "--armed-at-start",
             *extra,
         ]
 

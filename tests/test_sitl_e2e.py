@@ -42,6 +42,8 @@ LAUNCHER_TIMEOUT_S = 150.0
 
 
 def launcher(out: Path, duration_s: float, sim_base: int, zenoh_base: int, *extra: str):
+    """asv-sitl on a port plan (`port_plan`: ground-station ports follow the Zenoh ones)."""
+    n = len(load_scenario("paper-line").vessels)
     return [
         sys.executable,
         "-m",
@@ -57,6 +59,10 @@ def launcher(out: Path, duration_s: float, sim_base: int, zenoh_base: int, *extr
         str(sim_base),
         "--zenoh-port-base",
         str(zenoh_base),
+        "--gcs-port-base",
+        str(zenoh_base + n),
+        "--gcs-port",
+        str(zenoh_base + 2 * n),
         *extra,
     ]
 

@@ -4,6 +4,7 @@ timeout, with real processes and real UDP sockets on 127.0.0.1 (no mocks)."""
 from __future__ import annotations
 
 import ast
+import re
 import json
 import math
 import os
@@ -259,8 +260,9 @@ def test_bad_input_to_an_autopilot(tmp_path):
         stack.stop()
 
     lines = ap.log_text().strip().splitlines()
-    assert "link rejected {" in lines[-1], lines[-1]
-    rejected = ast.literal_eval(lines[-1][lines[-1].index("link rejected ") + 14 :])
+    found = re.search(r"simulator link rejected (\{.*?\});", lines[-1])
+    assert found, lines[-1]
+    rejected = ast.literal_eval(found.group(1))
     expected = {
         NOT_MAVLINK: repeat,
         WRONG_SYSTEM: repeat,

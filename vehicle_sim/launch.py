@@ -24,6 +24,7 @@ from typing import IO
 from tqdm import tqdm
 
 from autopilot.bus import ZENOH_PORT_BASE
+from autopilot.link import GCS_ADDRESS, GCS_PORT_BASE
 from vehicle_sim.cli_common import (
     add_scenario_options,
     output_dir,
@@ -58,6 +59,18 @@ def parser() -> argparse.ArgumentParser:
         metavar="ENDPOINT",
         help="start asv-router on ENDPOINT (e.g. tcp/127.0.0.1:7446) and connect every "
         "autopilot only to it, as clients",
+    )
+    p.add_argument(
+        "--gcs-port",
+        type=port_number,
+        default=GCS_ADDRESS[1],
+        help=f"UDP port of the ground station on 127.0.0.1 ({GCS_ADDRESS[1]})",
+    )
+    p.add_argument(
+        "--gcs-port-base",
+        type=port_number,
+        default=GCS_PORT_BASE,
+        help=f"vessel i's ground-station link on 127.0.0.1:gcs-port-base + i ({GCS_PORT_BASE})",
     )
     p.add_argument("--autopilot-timeout", type=positive_float, default=1.0)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -202,6 +215,11 @@ def _run(
                 args.gains,
                 "--sim-port-base",
                 str(args.sim_port_base),
+                "--gcs-port-base",
+                str(args.gcs_port_base),
+                "--gcs-address",
+                f"127.0.0.1:{args.gcs_port}",
+                "--armed-at-start",
                 *zenoh,
                 *controller,
                 *rt,

@@ -171,14 +171,20 @@ def decode_actuators(
     return ActuatorFrame(msg.time_usec, tau, bool(msg.mode & ARMED_FLAG))
 
 
-def encode_heartbeat(codec: mavlink.MAVLink, armed: bool, custom_mode: int = 0) -> bytes:
+def encode_heartbeat(
+    codec: mavlink.MAVLink,
+    armed: bool,
+    custom_mode: int = 0,
+    system_status: int = mavlink.MAV_STATE_ACTIVE,
+) -> bytes:
+    """A vessel's HEARTBEAT (to the simulator and to its ground station)."""
     base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (ARMED_FLAG if armed else 0)
     msg = codec.heartbeat_encode(
         mavlink.MAV_TYPE_SURFACE_BOAT,
         mavlink.MAV_AUTOPILOT_GENERIC,
         base,
         custom_mode,
-        mavlink.MAV_STATE_ACTIVE,
+        system_status,
     )
     return msg.pack(codec)
 
