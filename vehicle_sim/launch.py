@@ -74,6 +74,9 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--autopilot-timeout", type=positive_float, default=1.0)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--spawn", action="store_true", help="open a Rerun viewer (127.0.0.1) showing the run live"
+    )
     return p
 
 
@@ -183,6 +186,7 @@ def _run(
             "--out",
             str(out),
             *clock,
+            *(["--spawn"] if args.spawn else []),
         ],
         pipe_stdout=True,
     )
