@@ -72,6 +72,12 @@ def parser() -> argparse.ArgumentParser:
         default=GCS_PORT_BASE,
         help=f"vessel i's ground-station link on 127.0.0.1:gcs-port-base + i ({GCS_PORT_BASE})",
     )
+    p.add_argument(
+        "--gcs",
+        action="store_true",
+        help="the ground station's live table and prompt in this terminal (default: it runs "
+        "headless, recording DIR/gcs.tlog); quitting it ends the run",
+    )
     p.add_argument("--autopilot-timeout", type=positive_float, default=1.0)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument(
@@ -91,16 +97,23 @@ class Stack:
         self._logs: list[IO[str]] = []
 
     def start(
-        self, name: str, module: str, args: Sequence[str], pipe_stdout: bool = False
+        self,
+        name: str,
+        module: str,
+        args: Sequence[str],
+        pipe_stdout: bool = False,
+        terminal: bool = False,
     ) -> subprocess.Popen[str]:
+        """Start `python -m module args`, stderr to NAME.log; stdout there too, or piped
+        (pipe_stdout), or with `terminal` stdin and stdout left on this terminal."""
         log = open(self.out / f"{name}.log", "w", encoding="utf-8")  # noqa: SIM115
         self._logs.append(log)
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         proc = subprocess.Popen(
             [sys.executable, "-m", module, *args],
-            stdout=subprocess.PIPE if pipe_stdout else log,
+            stdout=None if terminal else subprocess.PIPE if pipe_stdout else log,
             stderr=log,
-            stdin=subprocess.DEVNULL,
+            stdin=None if terminal else subprocess.DEVNULL,
             text=True,
             env=env,
         )
@@ -156,6 +169,27 @@ def _wait_ready(stack: Stack, name: str, proc: subprocess.Popen[str]) -> None:
         event.clear()
 
 
+def _start_gcs(
+    args: argparse.Namespace, scenario: Scenario, out: Path, stack: Stack
+) -> subprocess.Popen[str]:
+    """The ground station, listening before any vessel exists: it records DIR/gcs.tlog and
+    arms every vessel in its boot mode once all are seen; headless unless --gcs."""
+    gcs_args = [
+        "--listen",
+        f"127.0.0.1:{args.gcs_port}",
+        "--tlog",
+        str(out / "gcs.tlog"),
+        "--start",
+        "--expect",
+        str(len(scenario.vessels)),
+    ]
+    if args.gcs:
+        return stack.start("gcs", "gcs.cli", gcs_args, terminal=True)
+    gcs = stack.start("gcs", "gcs.cli", [*gcs_args, "--headless"], pipe_stdout=True)
+    _wait_ready(stack, "gcs", gcs)
+    return gcs
+
+
 def _main(argv: list[str] | None) -> int:
     args = parser().parse_args(argv)
     scenario = scenario_from_args(args)
@@ -171,6 +205,7 @@ def _main(argv: list[str] | None) -> int:
 def _run(
     args: argparse.Namespace, scenario: Scenario, out: Path, common: list[str], stack: Stack
 ) -> int:
+    gcs = _start_gcs(args, scenario, out, stack)
     clock = ["--realtime", "--speed", str(args.speed)] if args.realtime else []
     sim = stack.start(
         "sim",
@@ -231,13 +266,19 @@ def _run(
         )
     steps = round(args.duration / args.dt) + 1
     bar = tqdm(
-        total=steps, unit="step", disable=args.quiet, desc=f"sitl {scenario.name}", file=sys.stderr
+        total=steps,
+        unit="step",
+        disable=args.quiet or args.gcs,  # the terminal is the ground station's
+        desc=f"sitl {scenario.name}",
+        file=sys.stderr,
     )
     shown = 0
     while sim.poll() is None:
         if failure := stack.failed():
             bar.close()
             raise ConfigError(f"{failure[0]} failed: {failure[1]}")
+        if args.gcs and gcs.poll() is not None:
+            raise KeyboardInterrupt  # the user quit the ground station: the run ends as on Ctrl-C
         stack.events["sim"].wait(0.2)
         stack.events["sim"].clear()
         progress = [line for line in stack.lines["sim"][-5:] if line.startswith("PROGRESS")]
