@@ -11,6 +11,12 @@ HELLO_TIME_USEC), and a follower announces itself to the simulator only once one
 of its leader's samples came through: Zenoh propagates declarations
 asynchronously, and a sample published before the route exists is lost.
 
+With `faults` set, the leader's samples go through a seeded
+`vehicle_sim.faults.FaultInjector` as they arrive (loss, duplication, reordering,
+delay of the measurements). In lockstep a lost sample of step k − 1 makes the
+follower wait `lockstep_wait_s` and then use the newest one it has (counted as a
+stale measurement).
+
 Default topology: peer mode, multicast scouting off, each vessel listening on
 tcp/127.0.0.1:(ZENOH_PORT_BASE + index) and a follower connecting to its leader's
 listener (the formation graph is the link graph), so nothing needs to be started
@@ -25,7 +31,6 @@ import json
 import logging
 import math
 import struct
-import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable
@@ -34,6 +39,7 @@ from dataclasses import dataclass
 import zenoh
 
 from vehicle_sim.errors import ConfigError
+from vehicle_sim.faults import FaultInjector, LinkFaults
 
 log = logging.getLogger("asv-autopilot.bus")
 ZENOH_PORT_BASE = 7447
@@ -57,6 +63,7 @@ class BusConfig:
     connect: tuple[str, ...] = ()
     lease_ms: int = 1000  # how soon a frozen peer is declared gone
     low_latency: bool = True  # Zenoh's low-latency transport: no batching, no QoS lanes
+    faults: LinkFaults | None = None  # injected on the leader's samples as they arrive
 
 
 @dataclass(frozen=True)
@@ -108,6 +115,11 @@ class FleetBus:
         self._latest: LeaderSample | None = None
         self._leader_alive = False
         self.leader_heard = False  # a sample came through: the route from the leader is up
+        self.faults = (
+            FaultInjector[bytes](cfg.faults, vessel_id)
+            if cfg.faults is not None and cfg.faults.active
+            else None
+        )
         self.session = open_session(cfg)
         self._publisher = self.session.declare_publisher(position_key(vessel_id))
         self._token = self.session.liveliness().declare_token(alive_key(vessel_id))
@@ -132,7 +144,15 @@ class FleetBus:
                     self._samples.clear()
         if self._positions is not None:
             while (sample := self._positions.try_recv()) is not None:
-                self._on_position(sample.payload.to_bytes())
+                data = sample.payload.to_bytes()
+                if self.faults is None:
+                    self._on_position(data)
+                else:
+                    for d in self.faults.push(data, time.monotonic()):
+                        self._on_position(d)
+        if self.faults is not None:
+            for d in self.faults.due(time.monotonic()):
+                self._on_position(d)
 
     def _on_position(self, data: bytes) -> None:
         if len(data) != POSITION.size:
@@ -198,13 +218,13 @@ class FleetBus:
             self.session.close()
 
 
-def run_router(listen: tuple[str, ...], stop: threading.Event, ready: Callable[[], None]) -> None:
-    """A Zenoh router (no zenohd on PyPI/Debian: a router-mode session routes the same).
-
-    `ready()` is called once the router listens."""
+def run_router(listen: tuple[str, ...], ready: Callable[[], None]) -> None:
+    """A Zenoh router (no zenohd on PyPI/Debian: a router-mode session routes the same),
+    until KeyboardInterrupt. `ready()` is called once the router listens."""
     session = open_session(BusConfig(mode="router", listen=listen))
     try:
         ready()
-        stop.wait()
+        while True:
+            time.sleep(3600)
     finally:
         session.close()

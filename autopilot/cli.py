@@ -8,7 +8,6 @@ import logging
 import os
 import signal
 import sys
-import threading
 
 from autopilot.bus import ZENOH_PORT_BASE, BusConfig, FleetBus
 from autopilot.gains import gains_by_name
@@ -25,6 +24,7 @@ from vehicle_sim.cli_common import (
     udp_address,
 )
 from vehicle_sim.errors import ConfigError
+from vehicle_sim.faults import LinkFaults
 from vehicle_sim.sitl_protocol import AUTOPILOT_COMPONENT_ID, SIM_PORT_BASE, new_codec
 
 
@@ -67,6 +67,13 @@ def parser() -> argparse.ArgumentParser:
         action="store_true",
         help="boot armed (ArduPilot's ARMING_REQUIRE=0); default: disarmed until a GCS arms",
     )
+    p.add_argument(
+        "--zenoh-faults",
+        default="",
+        metavar="SPEC",
+        help="faults on the leader's measurements: loss=P,duplicate=P,reorder=P,delay_ms=MS",
+    )
+    p.add_argument("--fault-seed", type=int, default=0, help="seed of the injected faults (0)")
     p.add_argument("--origin-lat", type=finite_float, default=GeoOrigin().latitude_deg)
     p.add_argument("--origin-lon", type=finite_float, default=GeoOrigin().longitude_deg)
     return p
@@ -120,7 +127,12 @@ def _main(argv: list[str] | None) -> int:
         gcs_address,
         new_codec(args.id, AUTOPILOT_COMPONENT_ID),
     )
-    bus = FleetBus(args.id, spec.leader, BusConfig(args.zenoh_mode, tuple(listen), tuple(connect)))
+    faults = LinkFaults.parse(args.zenoh_faults, args.fault_seed)
+    bus = FleetBus(
+        args.id,
+        spec.leader,
+        BusConfig(args.zenoh_mode, tuple(listen), tuple(connect), faults=faults),
+    )
     link = SimulatorLink(
         args.host, args.sim_port_base + index, args.id, scenario.limits, not args.realtime
     )
@@ -134,9 +146,11 @@ def _main(argv: list[str] | None) -> int:
     autopilot = VesselAutopilot(
         scenario, args.id, gains_by_name(args.gains), config, link, bus, ground
     )
-    stop = threading.Event()
+    # A plain list, not a threading.Event: a handler that takes a lock deadlocks when a
+    # second signal arrives while the first one's handler holds it (seen: SIGTERM twice).
+    signals: list[int] = []
     for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+        signal.signal(sig, lambda s, _frame: signals.append(s))
     logging.getLogger("asv-autopilot").info(
         "vessel %d (%s) up: simulator %s:%d, ground station link 127.0.0.1:%d (telemetry to %s), "
         "zenoh listen %s",
@@ -149,13 +163,14 @@ def _main(argv: list[str] | None) -> int:
         listen,
     )
     try:
-        autopilot.run(stop.is_set)
+        autopilot.run(lambda: bool(signals))
     finally:
         link.close()
         ground.close()
         bus.close()
         logging.getLogger("asv-autopilot").info(
             "vessel %d down after %d steps: %d resets, %d failsafes, %d stale measurements, "
+            "%d repeated and %d late states, "
             "%d ground-station failsafes; simulator link rejected %s; ground link ignored %s; "
             "requests refused %s",
             args.id,
@@ -163,6 +178,8 @@ def _main(argv: list[str] | None) -> int:
             autopilot.resets,
             autopilot.failsafes,
             autopilot.stale_measurements,
+            autopilot.repeated_states,
+            autopilot.late_states,
             autopilot.gcs_failsafes,
             link.stats.rejected,
             ground.stats.rejected,

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import signal
 import sys
-import threading
 
 from autopilot.bus import ZENOH_PORT_BASE, run_router
 from vehicle_sim.cli_common import run_main
@@ -22,10 +22,9 @@ def _main(argv: list[str] | None) -> int:
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     listen = tuple(args.listen or [f"tcp/127.0.0.1:{ZENOH_PORT_BASE - 1}"])
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
-    run_router(listen, stop, lambda: print(f"READY {' '.join(listen)}", flush=True))
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # as Ctrl-C: the session closes
+    with contextlib.suppress(KeyboardInterrupt):
+        run_router(listen, lambda: print(f"READY {' '.join(listen)}", flush=True))
     return 0
 
 

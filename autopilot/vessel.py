@@ -12,9 +12,12 @@ ArduPilot's ARMING_REQUIRE = 0). HOLD gives zero thrust. FAILSAFE: a follower in
 FORMATION whose leader is lost (liveliness token gone, or no position for
 `leader_timeout_s`) gets zero thrust until the leader's positions return, then
 FORMATION again. The controller restarts clean whenever it starts acting again
-(armed, out of HOLD or FAILSAFE) and when the simulator's time goes backwards or
-its reset counter changes (a restarted simulator). Ground station silent for
-GCS_FS_TIMEOUT after it was heard: GCS_FS_ACTION (0 continue, 1 HOLD).
+(armed, out of HOLD or FAILSAFE) and when the simulator's time goes backwards by
+more than STALE_WINDOW_US or its reset counter changes (a restarted simulator).
+A state repeated by the simulator (its controls were lost) is answered with the
+controls already computed; an older state arriving late (reordered) is ignored.
+Ground station silent for GCS_FS_TIMEOUT after it was heard: GCS_FS_ACTION
+(0 continue, 1 HOLD).
 """
 
 from __future__ import annotations
@@ -51,6 +54,7 @@ from vehicle_sim.sitl_protocol import ActuatorFrame, LinkStats, StateFrame, mavl
 
 log = logging.getLogger("asv-autopilot")
 ACTIVE_MODES = (Mode.FORMATION, Mode.LEADER_PATH)
+STALE_WINDOW_US = 1_000_000  # states at most this much older than the last: late, not a restart
 
 
 class Link(Protocol):
@@ -132,10 +136,13 @@ class VesselAutopilot:
         self.reset_counter: int | None = None
         self.last_state: np.ndarray | None = None
         self.last_step: FleetStep | None = None
+        self.last_answer: ActuatorFrame | None = None
         self.steps = 0
         self.resets = 0
         self.failsafes = 0
         self.stale_measurements = 0
+        self.repeated_states = 0
+        self.late_states = 0
         self.gcs_failsafes = 0
         self.refused: dict[str, int] = {}  # ground-station requests refused, by reason
         self._dt_us = round(config.dt_s * 1e6)
@@ -319,12 +326,18 @@ class VesselAutopilot:
             self.stale_measurements += 1
         return np.array([[sample.north_m, sample.east_m]])
 
-    def on_state(self, frame: StateFrame) -> ActuatorFrame:
-        """One control step for the state of simulator step time_usec."""
+    def on_state(self, frame: StateFrame) -> ActuatorFrame | None:
+        """One control step for the state of simulator step time_usec (None: no answer)."""
         t = frame.time_usec
-        if self.last_time_usec is not None and (
-            t <= self.last_time_usec or frame.reset_counter != self.reset_counter
-        ):
+        last = self.last_time_usec
+        if last is not None and frame.reset_counter == self.reset_counter:
+            if t == last and self.last_answer is not None:
+                self.repeated_states += 1  # our controls were lost: the same answer again
+                return self.last_answer
+            if last - STALE_WINDOW_US <= t < last:
+                self.late_states += 1  # overtaken by a newer state: nothing to answer
+                return None
+        if last is not None and (t <= last or frame.reset_counter != self.reset_counter):
             self._reset("simulator time went backwards or the simulator restarted")
         dt = self.config.dt_s
         if self.last_time_usec is not None and 0 < t - self.last_time_usec <= 10 * self._dt_us:
@@ -355,7 +368,8 @@ class VesselAutopilot:
             self._controller_clean = True
             self.last_step = None
         self.steps += 1
-        return ActuatorFrame(t, tau, self.armed)
+        self.last_answer = ActuatorFrame(t, tau, self.armed)
+        return self.last_answer
 
     def run(self, should_stop: Callable[[], bool]) -> None:
         """Serve the simulator and the ground stations until should_stop() is true.
@@ -375,4 +389,6 @@ class VesselAutopilot:
             if frame is None:
                 continue
             started = True
-            self.link.send_actuators(self.on_state(frame))
+            answer = self.on_state(frame)
+            if answer is not None:
+                self.link.send_actuators(answer)

@@ -29,25 +29,50 @@ TRAJECTORY_COLUMNS = (
 )
 
 
+class TrajectoryWriter:
+    """trajectories.csv written as the run goes: chunks of steps appended and flushed, so
+    that a run that is killed leaves a file that is complete up to its last chunk."""
+
+    def __init__(self, path: Path, vessel_ids: FloatArray) -> None:
+        self.vessel_ids = np.asarray(vessel_ids)
+        self._file = open(path, "w", encoding="utf-8")  # noqa: SIM115 (closed in close())
+        self._file.write(",".join(TRAJECTORY_COLUMNS) + "\n")
+        self._file.flush()
+
+    def append(self, t_s: FloatArray, states: FloatArray, tau: FloatArray) -> None:
+        """One row per vessel per step; states (K, N, 6), tau (K, N, 2)."""
+        k, n = states.shape[:2]
+        table = np.empty((k * n, len(TRAJECTORY_COLUMNS)))
+        table[:, 0] = np.repeat(t_s, n)
+        table[:, 1] = np.tile(self.vessel_ids, k)
+        table[:, 2:8] = states.reshape(k * n, 6)
+        table[:, 8:10] = tau.reshape(k * n, 2)
+        np.savetxt(self._file, table, fmt=["%.4f", "%d"] + ["%.9g"] * 8, delimiter=",")
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
 def write_trajectories_csv(
     path: Path, t_s: FloatArray, vessel_ids: FloatArray, states: FloatArray, tau: FloatArray
 ) -> None:
     """One row per vessel per step; states (K, N, 6), tau (K, N, 2)."""
-    k, n = states.shape[:2]
-    table = np.empty((k * n, len(TRAJECTORY_COLUMNS)))
-    table[:, 0] = np.repeat(t_s, n)
-    table[:, 1] = np.tile(vessel_ids, k)
-    table[:, 2:8] = states.reshape(k * n, 6)
-    table[:, 8:10] = tau.reshape(k * n, 2)
-    fmt = ["%.4f", "%d"] + ["%.9g"] * 8
-    np.savetxt(
-        path, table, fmt=fmt, delimiter=",", header=",".join(TRAJECTORY_COLUMNS), comments=""
-    )
+    writer = TrajectoryWriter(path, vessel_ids)
+    try:
+        writer.append(t_s, states, tau)
+    finally:
+        writer.close()
 
 
 def read_trajectories_csv(path: Path) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """(t_s (K,), vessel_ids (N,), states (K, N, 6), tau (K, N, 2)) from write_trajectories_csv."""
-    table = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    """(t_s (K,), vessel_ids (N,), states (K, N, 6), tau (K, N, 2)) from write_trajectories_csv.
+
+    A file cut short by a killed writer is read up to its last complete step."""
+    lines = path.read_text(encoding="utf-8").splitlines(keepends=True)[1:]
+    if lines and not lines[-1].endswith("\n"):
+        lines.pop()  # a row cut in the middle
+    table = np.loadtxt(lines, delimiter=",", ndmin=2).reshape(-1, len(TRAJECTORY_COLUMNS))
     ids = np.unique(table[:, 1]).astype(int)
     order = np.lexsort((table[:, 1], table[:, 0]))
     table = table[order]

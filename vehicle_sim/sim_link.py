@@ -6,6 +6,8 @@ HEARTBEAT from elsewhere (a restarted autopilot); actuator frames are taken only
 from that address.
 Every datagram is validated: not MAVLink, wrong system id, unexpected type,
 non-finite or out-of-range values are counted and logged once per reason.
+With `faults` set, every datagram in both directions goes through a seeded
+`vehicle_sim.faults.FaultInjector` (loss, duplication, reordering, delay).
 """
 
 from __future__ import annotations
@@ -14,9 +16,11 @@ import errno
 import logging
 import select
 import socket
+import time
 from dataclasses import dataclass
 
 from vehicle_sim.errors import ConfigError
+from vehicle_sim.faults import FaultInjector, LinkFaults
 from vehicle_sim.model import ActuatorLimits
 from vehicle_sim.sitl_protocol import (
     SIM_COMPONENT_ID,
@@ -58,7 +62,12 @@ def bind_udp(host: str, port: int, what: str) -> socket.socket:
 
 class SimLink:
     def __init__(
-        self, host: str, port_base: int, vessel_ids: list[int], limits: ActuatorLimits
+        self,
+        host: str,
+        port_base: int,
+        vessel_ids: list[int],
+        limits: ActuatorLimits,
+        faults: LinkFaults | None = None,
     ) -> None:
         self.vessel_ids = vessel_ids
         self.limits = limits
@@ -76,6 +85,23 @@ class SimLink:
         self.stats = [LinkStats() for _ in vessel_ids]
         self.modes: list[int | None] = [None] * len(vessel_ids)  # custom_mode of the last HEARTBEAT
         self.armed = [False] * len(vessel_ids)  # SAFETY_ARMED in the last HEARTBEAT
+        self.faults = faults if faults is not None and faults.active else None
+        f = self.faults or LinkFaults()
+        self._out = [FaultInjector[bytes](f, 2 * i) for i in range(len(vessel_ids))]
+        self._in = [
+            FaultInjector[tuple[bytes, tuple[str, int]]](f, 2 * i + 1)
+            for i in range(len(vessel_ids))
+        ]
+
+    def fault_counts(self) -> dict[int, dict[str, dict[str, int]]]:
+        """Faults injected so far, per vessel id and direction."""
+        return {
+            vid: {
+                "to_autopilot": dict(self._out[i].counts),
+                "from_autopilot": dict(self._in[i].counts),
+            }
+            for i, vid in enumerate(self.vessel_ids)
+        }
 
     @property
     def ports(self) -> list[int]:
@@ -86,21 +112,49 @@ class SimLink:
             s.close()
 
     def send_state(self, index: int, frame: StateFrame) -> None:
+        data = encode_state(self.codec, frame)
+        if self.faults is None:
+            self._sendto(index, data)
+        else:
+            for d in self._out[index].push(data, time.monotonic()):
+                self._sendto(index, d)
+
+    def _sendto(self, index: int, data: bytes) -> None:
         peer = self.peers[index]
         if peer is None:
             return
         try:
-            self.sockets[index].sendto(encode_state(self.codec, frame), peer)
+            self.sockets[index].sendto(data, peer)
         except OSError as exc:  # e.g. ECONNREFUSED reported for an earlier datagram
             log.debug("send to vessel %d failed: %s", self.vessel_ids[index], exc)
 
+    def _release_delayed(self, out: list[Received]) -> float | None:
+        """Deliver the delayed datagrams that are due; the wall time of the next one."""
+        now = time.monotonic()
+        nxt = None
+        for i in range(len(self.sockets)):
+            for data in self._out[i].due(now):
+                self._sendto(i, data)
+            for data, addr in self._in[i].due(now):
+                out.extend(self._parse(i, data, addr))
+            for t in (self._out[i].next_due_s(), self._in[i].next_due_s()):
+                if t is not None and (nxt is None or t < nxt):
+                    nxt = t
+        return nxt
+
     def poll(self, timeout_s: float) -> list[Received]:
         """Wait up to timeout_s for data, then drain every socket that has some."""
+        out: list[Received] = []
+        if self.faults is not None:
+            nxt = self._release_delayed(out)
+            if out:
+                timeout_s = 0.0  # something to hand over already: just drain the sockets
+            elif nxt is not None:
+                timeout_s = min(timeout_s, nxt - time.monotonic())
         try:
             ready, _, _ = select.select(self.sockets, [], [], max(0.0, timeout_s))
         except InterruptedError:
-            return []
-        out: list[Received] = []
+            return out
         for sock in ready:
             index = self._index_of_fd[sock.fileno()]
             while True:
@@ -110,7 +164,11 @@ class SimLink:
                     break
                 except OSError:
                     break
-                out.extend(self._parse(index, data, addr))
+                if self.faults is None:
+                    out.extend(self._parse(index, data, addr))
+                else:
+                    for d, a in self._in[index].push((data, addr), time.monotonic()):
+                        out.extend(self._parse(index, d, a))
         return out
 
     def _reject(self, index: int, reason: str) -> None:
