@@ -19,7 +19,8 @@ from vehicle_sim.cli_common import (
     run_main,
     scenario_from_args,
 )
-from vehicle_sim.inprocess import MeasurementNoise, run
+from vehicle_sim.inprocess import MeasurementNoise, RunRecord, run
+from vehicle_sim.recording import add_recording_options, recorder_from_args
 from vehicle_sim.run_output import fleet_metrics, write_metrics_json, write_trajectories_csv
 
 
@@ -45,7 +46,25 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None, help="run directory (runs/<scenario>)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_recording_options(p)
     return p
+
+
+def _record(args: argparse.Namespace, record: RunRecord, out: Path) -> None:
+    """out/formation.rrd and/or the live viewer (--spawn) of a finished run."""
+    recorder = recorder_from_args(args, record.scenario, out)
+    if recorder is None:
+        return
+    with recorder:
+        recorder.log_plant(record.t_s, record.states, record.tau)
+        recorder.log_followers(
+            record.t_s,
+            record.s,
+            record.s_d,
+            record.nn_output,
+            record.f_true,
+            follower_ids=record.follower_ids,
+        )
 
 
 def _main(argv: list[str] | None) -> int:
@@ -84,6 +103,7 @@ def _main(argv: list[str] | None) -> int:
             "seed": args.seed,
         }
     write_metrics_json(out / "metrics.json", header, metrics)
+    _record(args, record, out)
     if not args.no_figures:
         figures.write_all(record, out)
     print(f"{scenario.name}: {args.duration:g} s simulated in {wall:.2f} s wall -> {out}")

@@ -19,6 +19,7 @@ from vehicle_sim.cli_common import (
     run_main,
     scenario_from_args,
 )
+from vehicle_sim.recording import add_recording_options, recorder_from_args
 from vehicle_sim.run_output import write_trajectories_csv
 from vehicle_sim.sim_link import SimLink
 from vehicle_sim.simulator import ClockConfig, Simulator
@@ -54,6 +55,7 @@ def parser() -> argparse.ArgumentParser:
         help="start only once every autopilot is armed (by the ground station)",
     )
     p.add_argument("--out", type=Path, default=Path("runs/sim"), help="directory for outputs")
+    add_recording_options(p)
     return p
 
 
@@ -77,16 +79,22 @@ def _main(argv: list[str] | None) -> int:
     )
     ids = [v.id for v in scenario.vessels]
     link = SimLink(args.host, args.port_base, ids, scenario.limits)
+    recorder = recorder_from_args(args, scenario, out)
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     print(f"READY {' '.join(map(str, link.ports))}", flush=True)
     sim = Simulator(scenario, clock, link)
     try:
         sim.wait_for_autopilots()
-        result = sim.run(lambda k, total: print(f"PROGRESS {k} {total}", flush=True))
+        result = sim.run(
+            lambda k, total: print(f"PROGRESS {k} {total}", flush=True),
+            None if recorder is None else recorder.log_plant,
+        )
     except KeyboardInterrupt:
         result = sim.result
     finally:
         link.close()
+        if recorder is not None:
+            recorder.close()  # SIGTERM and Ctrl-C too: the file gets its footer
     write_trajectories_csv(out / "trajectories.csv", result.t_s, ids, result.states, result.tau)
     status = {
         "steps": len(result.t_s),
@@ -98,6 +106,7 @@ def _main(argv: list[str] | None) -> int:
         "late_frames": {str(k): v for k, v in result.late_frames.items()},
         "step_latency_us_p50": _percentile(result.step_latency_us, 50),
         "step_latency_us_p99": _percentile(result.step_latency_us, 99),
+        "recording_s": None if recorder is None else recorder.busy_s,
         "links": {
             str(vid): {"received": s.received, "rejected": s.rejected}
             for vid, s in zip(ids, link.stats, strict=True)

@@ -12,9 +12,12 @@ rejoins with its next valid frame. Timeouts are logged and counted.
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import signal
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -26,6 +29,30 @@ from vehicle_sim.sim_link import Received, SimLink
 from vehicle_sim.sitl_protocol import StateFrame, dt_usec
 
 log = logging.getLogger("asv-sim")
+
+ON_STEPS_EVERY_S = 1.0  # simulated s between calls of Simulator.run's on_steps
+
+
+@contextlib.contextmanager
+def interrupts_deferred() -> Iterator[None]:
+    """SIGINT and SIGTERM held back while the block runs, then delivered: a Ctrl-C or
+    SIGTERM lands between two `on_steps` calls, never inside one (which would leave
+    its outputs with part of a chunk, and the chunk then handed over again)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    previous = {
+        sig: signal.signal(sig, lambda s, _frame: caught.append(s))
+        for sig in (signal.SIGINT, signal.SIGTERM)
+    }
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, signal.SIG_DFL if handler is None else handler)
+        if caught:
+            signal.raise_signal(caught[0])
 
 
 @dataclass(frozen=True)
@@ -151,8 +178,17 @@ class Simulator:
             elif not self.silent[i]:
                 self._mark_silent(i)
 
-    def run(self, progress: Callable[[int, int], None] | None = None) -> SimResult:
-        """Integrate all steps; stops early (results kept) on KeyboardInterrupt."""
+    def run(
+        self,
+        progress: Callable[[int, int], None] | None = None,
+        on_steps: Callable[[FloatArray, FloatArray, FloatArray], None] | None = None,
+    ) -> SimResult:
+        """Integrate all steps; stops early (results kept) on KeyboardInterrupt.
+
+        `on_steps(t_s, states, tau)` gets the steps recorded since its previous call,
+        every ON_STEPS_EVERY_S of simulated time and once at the end (also when
+        interrupted), each step exactly once: the live recording's hook.
+        """
         c = self.clock
         step_us = dt_usec(c.dt_s)
         x = self.scenario.initial_states()
@@ -161,6 +197,8 @@ class Simulator:
         last_rx = [time.monotonic()] * n
         start = time.monotonic()
         chunk = max(1, self.steps // 100)
+        every = max(1, round(ON_STEPS_EVERY_S / c.dt_s))
+        handed = 0  # steps given to on_steps so far
         try:
             for k in range(self.steps):
                 t_usec = k * step_us
@@ -192,10 +230,25 @@ class Simulator:
                 x = self.dynamics.rk4_step(k * c.dt_s, x, tau, c.dt_s)
                 if progress is not None and (k + 1) % chunk == 0:
                     progress(k + 1, self.steps)
+                if on_steps is not None and self.done - handed >= every:
+                    with interrupts_deferred():
+                        on_steps(*self._recorded(handed, self.done))
+                        handed = self.done
         except KeyboardInterrupt:
             log.warning("interrupted after %d of %d steps", self.done, self.steps)
         self.result.wall_s = time.monotonic() - start
         self.result.t_s = np.arange(self.done) * c.dt_s
         self.result.states = self.states[: self.done]
         self.result.tau = self.tau[: self.done]
+        if on_steps is not None and handed < self.done:
+            with interrupts_deferred():
+                on_steps(*self._recorded(handed, self.done))
         return self.result
+
+    def _recorded(self, start: int, stop: int) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(t_s, states, tau) of recorded steps start..stop − 1."""
+        return (
+            np.arange(start, stop) * self.clock.dt_s,
+            self.states[start:stop],
+            self.tau[start:stop],
+        )

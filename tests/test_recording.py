@@ -1,0 +1,347 @@
+"""formation.rrd: real files written by the recorder, `asv-run` and `asv-sim`, checked
+with the rerun CLI (`rerun rrd verify | print | merge`): entity paths and archetypes,
+every vessel named, the `sim_time` timeline spanning the run, chunked columns, and a
+recording whose writer was killed (SIGKILL) repaired by `rerun rrd merge`."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from sitl_helpers import SitlStack, free_port_block, port_plan
+
+from vehicle_sim import run_cli
+from vehicle_sim.recording import FormationRecorder, RecorderConfig, viewer_command
+from vehicle_sim.scenario import Scenario, load_scenario
+
+RERUN = shutil.which("rerun", path=str(Path(sys.executable).parent)) or "rerun"
+ENV = {**os.environ, "RERUN_ANALYTICS": "0", "PYTHONUNBUFFERED": "1"}
+LABELS = ["L5", "F1", "F2", "F3", "F4"]  # paper-line, in file order
+
+PLANT_ENTITIES = {
+    "/map/hulls": "Arrows2D",
+    "/map/trails": "Points2D",
+    "/map/los": "Arrows2D",
+    "/map/targets": "Points2D",
+    "/series/u": "Scalars",
+    "/series/r": "Scalars",
+    "/series/tau_u": "Scalars",
+    "/series/tau_r": "Scalars",
+    "/series/rho/true": "Scalars",
+    "/series/rho/command": "Scalars",
+    "/series/lambda/true": "Scalars",
+    "/series/lambda/command": "Scalars",
+}
+CONTROLLER_ENTITIES = {
+    f"/series/{leaf}/{kind}": "Scalars"
+    for kind, leaves in (
+        ("measured", ("rho", "lambda")),
+        ("filtered", ("rho", "lambda")),
+        ("nn", ("nn_u", "nn_r")),
+        ("f_true", ("nn_u", "nn_r")),
+    )
+    for leaf in leaves
+}
+
+
+# --------------------------------------------------------------------------- the rerun CLI
+
+
+def rrd(*args: object) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [RERUN, "rrd", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=ENV,
+        check=False,
+    )
+
+
+def verified(path: Path) -> bool:
+    return rrd("verify", path).returncode == 0
+
+
+_CHUNK = re.compile(r"with \d+ rows \(.*?\) - (/\S*) - data columns: \[(.*)\]")
+
+
+def archetypes(path: Path) -> dict[str, set[str]]:
+    """Entity path -> archetypes of its components, from `rerun rrd print`."""
+    out = rrd("print", path)
+    assert out.returncode == 0, out.stderr[-2000:]
+    found: dict[str, set[str]] = {}
+    for entity, columns in _CHUNK.findall(out.stdout):
+        found.setdefault(entity, set()).update(c.split(":")[0] for c in columns.split())
+    return found
+
+
+def static_cell(path: Path, entity: str, component: str) -> str:
+    """The printed value of a static component, e.g. `[L5, F1]` (`rerun rrd print -vvv`)."""
+    out = rrd("print", "-vvv", "--entity", entity, path).stdout
+    for block in out.split("Chunk(")[1:]:
+        header = next((ln for ln in block.splitlines() if component in ln and "┆" in ln), None)
+        if header is None or "with 1 rows" not in block.splitlines()[0]:
+            continue
+        col = [c.strip(" │") for c in header.split("┆")].index(component)
+        row = next(ln for ln in block.splitlines() if ln.strip("│ ").startswith("row_"))
+        return [c.strip(" │") for c in row.split("┆")][col]
+    raise AssertionError(f"no static {component} on {entity}")
+
+
+_ISO = re.compile(r"^P(?:(\d+)D)?(?:T(?:(\d+)H)?(?:(\d+)M)?(?:([\d.]+)S)?)?$")
+
+
+def _seconds(iso: str) -> float:
+    d, h, m, s = (float(g) if g else 0.0 for g in _ISO.match(iso).groups())
+    return ((d * 24 + h) * 60 + m) * 60 + s
+
+
+def timelines(path: Path) -> dict[str, tuple[int, int, float, float]]:
+    """Entity path -> (temporal chunks, rows, first, last sim_time in s), from the footer
+    (`rerun rrd print --footers true --footers-lod 1`; a file needs its footer)."""
+    out = rrd("print", "--footers", "true", "--footers-lod", "1", path)
+    assert out.returncode == 0, out.stderr[-2000:]
+    spans: dict[str, tuple[int, int, float, float]] = {}
+    names: list[str] = []
+    for line in out.stdout.splitlines():
+        cells = [c.strip(" │") for c in line.split("┆")]
+        if cells[0] == "chunk_entity_path":
+            names = cells
+        elif len(cells) == len(names) and cells[0].startswith("/") and "sim_time:start" in names:
+            row = dict(zip(names, cells, strict=True))
+            if row["chunk_is_static"] == "true":
+                continue
+            start, end = _seconds(row["sim_time:start"]), _seconds(row["sim_time:end"])
+            n, rows, lo, hi = spans.get(row["chunk_entity_path"], (0, 0, np.inf, -np.inf))
+            spans[row["chunk_entity_path"]] = (
+                n + 1,
+                rows + int(row["chunk_num_rows"]),
+                min(lo, start),
+                max(hi, end),
+            )
+    return spans
+
+
+def assert_recording(
+    path: Path, entities: dict[str, str], rows: int, last_s: float, labels: list[str] = LABELS
+) -> dict[str, tuple[int, int, float, float]]:
+    """Every entity present with its archetype, `rows` rows from 0 to `last_s` on
+    sim_time, every vessel named on the map and in the legends."""
+    found = archetypes(path)
+    spans = timelines(path)
+    for entity, archetype in entities.items():
+        assert archetype in found.get(entity, set()), f"{entity}: {found.get(entity)}"
+        _, n, first, last = spans[entity]
+        assert (n, first) == (rows, 0.0), f"{entity}: {spans[entity]}"
+        assert last == pytest.approx(last_s, abs=1e-9), f"{entity}: {spans[entity]}"
+    assert static_cell(path, "/map/hulls", "Arrows2D:labels") == f"[{', '.join(labels)}]"
+    assert static_cell(path, "/series/u", "SeriesLines:names") == f"[{', '.join(labels)}]"
+    followers = [label for label in labels if label.startswith("F")]
+    targets = static_cell(path, "/map/targets", "Points2D:labels")
+    assert targets == f"[{', '.join(f + '*' for f in followers)}]"
+    return spans
+
+
+def straight_run(scenario: Scenario, steps: int, dt_s: float = 0.01) -> tuple[np.ndarray, ...]:
+    """(t_s, states, tau) of every vessel going north at 0.3 m/s from its start pose."""
+    t = np.arange(steps) * dt_s
+    states = np.repeat(scenario.initial_states()[None], steps, axis=0)
+    states[:, :, 0] += 0.3 * t[:, None]
+    states[:, :, 3] = 0.3
+    tau = np.full((steps, len(scenario.vessels), 2), [4.0, 0.0])
+    return t, states, tau
+
+
+def _listening(port: int) -> bool:
+    with socket.socket() as s:
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+# --------------------------------------------------------------------------- tests
+
+
+def test_asv_run_writes_formation_rrd(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    argv = ["--scenario", "paper-line", "--duration", "5", "--out", str(out), "--no-figures"]
+    assert run_cli.main([*argv, "--quiet"]) == 0
+    path = out / "formation.rrd"
+    assert verified(path)
+    # 0 .. 5 s at 50 Hz: 251 rows, everything in one chunk per entity
+    spans = assert_recording(path, PLANT_ENTITIES | CONTROLLER_ENTITIES, 251, 5.0)
+    assert {n for n, *_ in spans.values()} == {1}
+    assert path.stat().st_size < 2e6
+
+
+def test_asv_run_no_rrd(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    argv = ["--scenario", "paper-line", "--duration", "1", "--out", str(out), "--no-figures"]
+    assert run_cli.main([*argv, "--quiet", "--no-rrd"]) == 0
+    assert (out / "metrics.json").exists()
+    assert not (out / "formation.rrd").exists()
+
+
+def test_chunks_and_per_follower_telemetry(tmp_path: Path) -> None:
+    """log_plant in 1-s chunks (as the simulator calls it) and log_follower one value at
+    a time, at telemetry times (time_boot_ms / 1000)."""
+    scenario = load_scenario("paper-line")
+    t, states, tau = straight_run(scenario, 300)
+    path = tmp_path / "formation.rrd"
+    with FormationRecorder(path, scenario, "chunks") as recorder:
+        for a in range(0, len(t), 100):
+            recorder.log_plant(t[a : a + 100], states[a : a + 100], tau[a : a + 100])
+        for time_boot_ms in range(0, 3000, 100):  # 10 Hz: every sample kept
+            recorder.log_follower(1, time_boot_ms / 1000, s_d=(2.0, np.radians(-45.0)))
+        # 50 Hz decimation: 0.50 and 0.51 s share a tick, 0.52 s is the next one
+        recorder.log_follower(2, np.array([0.50, 0.51, 0.52]), nn_output=np.ones((3, 2)))
+        with pytest.raises(ValueError, match="not a follower"):
+            recorder.log_follower(5, 0.0, s=(1.0, 0.0))
+        with pytest.raises(ValueError, match="log_plant"):
+            recorder.log_plant(t[:3], states[:2], tau[:3])
+    assert verified(path)
+    spans = assert_recording(path, PLANT_ENTITIES, 150, 2.98)  # 0 .. 2.99 s at 50 Hz
+    for entity in PLANT_ENTITIES:
+        assert spans[entity][0] == 3, f"{entity}: one chunk per call, {spans[entity]}"
+    for entity in ("/series/rho/filtered/1", "/series/lambda/filtered/1"):
+        assert spans[entity][1:] == (30, 0.0, pytest.approx(2.9)), spans[entity]
+    for entity in ("/series/nn_u/nn/2", "/series/nn_r/nn/2"):
+        assert spans[entity][1:] == (2, 0.5, pytest.approx(0.52)), spans[entity]
+    assert static_cell(path, "/series/rho/filtered/1", "SeriesLines:names") == "[F1 ρ_d]"
+
+
+_WRITER = """
+import sys, time
+from pathlib import Path
+import numpy as np
+from vehicle_sim.recording import FormationRecorder
+from vehicle_sim.scenario import load_scenario
+sys.path.insert(0, sys.argv[2])
+from test_recording import straight_run
+scenario = load_scenario("paper-line")
+t, states, tau = straight_run(scenario, 300)
+recorder = FormationRecorder(Path(sys.argv[1]), scenario, "killed")
+for a in range(0, 300, 100):
+    recorder.log_plant(t[a : a + 100], states[a : a + 100], tau[a : a + 100])
+    print(f"LOGGED {t[a + 99]:.2f}", flush=True)
+time.sleep(120)  # killed here: never closed
+"""
+
+
+def test_killed_writer_is_repaired_by_merge(tmp_path: Path) -> None:
+    raw, fixed = tmp_path / "formation.rrd", tmp_path / "formation-fixed.rrd"
+    writer = subprocess.Popen(
+        [sys.executable, "-c", _WRITER, str(raw), str(Path(__file__).parent)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        stdin=subprocess.DEVNULL,
+        text=True,
+        env=ENV,
+        start_new_session=True,
+    )
+    try:
+        assert writer.stdout is not None
+        lines = [writer.stdout.readline().strip() for _ in range(3)]
+        assert lines == ["LOGGED 0.99", "LOGGED 1.99", "LOGGED 2.99"], writer.stderr.read()
+    finally:
+        os.killpg(writer.pid, signal.SIGKILL)
+        writer.communicate(timeout=30)
+    assert writer.returncode == -signal.SIGKILL
+    assert not verified(raw)  # no footer
+    merge = rrd("merge", "--continue-on-error", raw, "-o", fixed)
+    assert merge.returncode == 0, merge.stderr[-2000:]
+    assert verified(fixed)
+    assert_recording(fixed, PLANT_ENTITIES, 150, 2.98)  # everything up to the cut
+
+
+@pytest.mark.e2e
+def test_sim_sigterm_closes_recording(sitl_stack: SitlStack) -> None:
+    """asv-sim without autopilots runs at real time; SIGTERM mid-run: formation.rrd is
+    complete (it verifies without a repair) and holds every step simulated."""
+    ports = port_plan(5)
+    sim = sitl_stack.start_sim(ports.sim_base, 100.0, extra=["--connect-timeout", "0.5"])
+    sim.wait_line("READY", 30.0)
+    sim.wait_progress(200, 30.0)
+    sim.popen.send_signal(signal.SIGTERM)
+    assert sim.popen.wait(30) == 0
+    path = sitl_stack.out / "formation.rrd"
+    assert verified(path)
+    steps = json.loads((sitl_stack.out / "sim_status.json").read_text())["steps"]
+    last = np.floor((steps - 1) * 0.01 * 50 + 1e-6) / 50
+    assert_recording(path, PLANT_ENTITIES, round(last * 50) + 1, last)
+
+
+@contextlib.contextmanager
+def rerun_server(*args: str) -> Iterator[int]:
+    """A `rerun` gRPC server on 127.0.0.1 (a free port, yielded) standing in for a viewer;
+    SIGKILLed with its child on leaving."""
+    port = free_port_block(1)
+    server = subprocess.Popen(
+        [RERUN, "--bind", "127.0.0.1", "--port", str(port), *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        stdin=subprocess.DEVNULL,
+        env=ENV,
+        start_new_session=True,
+    )
+    try:
+        deadline = time.monotonic() + 30
+        while not _listening(port):
+            assert server.poll() is None and time.monotonic() < deadline, "no rerun server"
+            time.sleep(0.1)
+        yield port
+    finally:
+        os.killpg(server.pid, signal.SIGKILL)
+        server.wait(30)
+
+
+def test_spawn_streams_to_a_viewer_on_loopback(tmp_path: Path) -> None:
+    """--spawn connects to the viewer already listening on 127.0.0.1:port (here a
+    `rerun --save` server standing in for one) and still writes its own file; a viewer
+    it starts itself listens on 127.0.0.1 only."""
+    assert viewer_command(9876)[1:] == [
+        "--bind",
+        "127.0.0.1",
+        "--port",
+        "9876",
+        "--expect-data-soon",
+    ]
+    scenario = load_scenario("paper-line")
+    t, states, tau = straight_run(scenario, 100)
+    received, own = tmp_path / "viewer.rrd", tmp_path / "formation.rrd"
+    with rerun_server("--save", str(received)) as port:
+        config = RecorderConfig(viewer_port=port)
+        with FormationRecorder(own, scenario, "spawned", spawn=True, config=config) as recorder:
+            recorder.log_plant(t, states, tau)
+        deadline = time.monotonic() + 30
+        while "/map/hulls" not in archetypes(received):
+            assert time.monotonic() < deadline, "nothing reached the viewer"
+            time.sleep(0.2)
+    assert set(PLANT_ENTITIES) <= set(archetypes(received))
+    assert verified(own)
+
+
+def test_a_viewer_that_goes_away_leaves_the_file_complete(tmp_path: Path) -> None:
+    """The viewer killed mid-run: the file is complete (at close, a warning if the
+    viewer stream had data left to send)."""
+    scenario = load_scenario("paper-line")
+    t, states, tau = straight_run(scenario, 200)
+    path = tmp_path / "formation.rrd"
+    with rerun_server("--serve-grpc") as port:
+        config = RecorderConfig(viewer_port=port, viewer_timeout_s=1.0)
+        recorder = FormationRecorder(path, scenario, "viewer-gone", spawn=True, config=config)
+        recorder.log_plant(t[:100], states[:100], tau[:100])
+    recorder.log_plant(t[100:], states[100:], tau[100:])  # the viewer is gone
+    recorder.close()
+    assert verified(path)
+    assert_recording(path, PLANT_ENTITIES, 100, 1.98)

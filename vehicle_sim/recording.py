@@ -1,0 +1,573 @@
+"""Rerun recordings of a formation run: the `formation.rrd` of every run directory.
+
+The only module of the project that imports rerun. A `FormationRecorder` sends
+columns (`send_columns`: one call per entity per chunk of steps, never one per
+step) on the simulated-time timeline `sim_time`, decimated to `RecorderConfig.rate_hz`
+(50 Hz: every second step at dt = 0.01 s), and a blueprint that lays the views out:
+the formation map on the left, time series by quantity on the right.
+
+Every entity holds one quantity, with one instance per vessel (scenario order) or
+per follower, named in the legend and labelled on the map: few entities, so few
+chunks. What only the controllers know gets the same entities when it is logged
+for every follower at once (`log_followers`), and an entity per follower, suffixed
+`/<id>`, when it comes one follower at a time (`log_follower`, e.g. telemetry).
+
+| path | archetype | instances | what |
+|---|---|---|---|
+| `/map/hulls` | Arrows2D | vessels | the hull, stern to bow (length L, width B) at (x, y, ψ) |
+| `/map/trails` | Points2D | vessels | positions; the map shows all up to the time cursor |
+| `/map/los` | Arrows2D | followers | line of sight follower → leader: ρ, λ of (8)-(9) |
+| `/map/targets` | Points2D | followers | commanded point p_j − ρ_c[cos λ_c, sin λ_c] |
+| `/series/u`, `/series/r` | Scalars | vessels | surge speed (m/s), yaw rate (rad/s) |
+| `/series/tau_u`, `/series/tau_r` | Scalars | vessels | applied τ_u (N), τ_r (N·m) |
+| `/series/rho/true`, `/series/lambda/true` | Scalars | followers | ρ (m), λ (deg) of (8)-(9) |
+| `/series/rho/command`, `/series/lambda/command` | Scalars | followers | ρ_c, λ_c |
+| `/series/rho/measured`, `/series/lambda/measured` | Scalars | followers | the controller's s |
+| `/series/rho/filtered`, `/series/lambda/filtered` | Scalars | followers | s_d = c/(s+c)·s_c |
+| `/series/nn_u/nn`, `/series/nn_r/nn` | Scalars | followers | NN output Ŵᵀσ(V̂ᵀξ) of (39) |
+| `/series/nn_u/f_true`, `/series/nn_r/f_true` | Scalars | followers | f_i of (38) (truth) |
+
+"true" ρ, λ are computed from the true positions of the same step; the controller
+measures against its leader's position one step earlier (and, in `asv-run`, may add
+noise). Map coordinates are x = east (m), y = −north (m): the 2-D view's y axis
+points down, so north is up and the picture is not mirrored.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import shutil
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from autopilot.los import formation_point, los_measurement
+from vehicle_sim.errors import ConfigError
+from vehicle_sim.model import FloatArray
+from vehicle_sim.scenario import Scenario
+
+log = logging.getLogger("asv-recording")
+
+RRD_NAME = "formation.rrd"  # in every run directory
+TIMELINE = "sim_time"
+VIEWER_HOST = "127.0.0.1"
+
+Rgb = tuple[int, int, int]
+
+# one colour per vessel, in scenario order (matplotlib's tab10)
+_PALETTE: tuple[Rgb, ...] = (
+    (31, 119, 180),
+    (255, 127, 14),
+    (44, 160, 44),
+    (214, 39, 40),
+    (148, 103, 189),
+    (140, 86, 75),
+    (227, 119, 194),
+    (188, 189, 34),
+    (23, 190, 207),
+)
+_GREY: Rgb = (150, 150, 150)
+_WHITE: Rgb = (255, 255, 255)
+_DEG = float(np.degrees(1.0))  # λ is logged in degrees
+
+# per kind of series: (legend suffix, colour mixed into the vessel's, fraction mixed in)
+_KINDS: dict[str, tuple[str, Rgb, float]] = {
+    "true": ("", _WHITE, 0.0),
+    "command": ("_c", _WHITE, 0.7),
+    "measured": (" measured", _GREY, 0.5),
+    "filtered": ("_d", _WHITE, 0.35),
+    "nn": ("", _WHITE, 0.0),
+    "f_true": (" (truth)", _WHITE, 0.6),
+}
+
+# what the controllers know: (argument, kind of series, (entity subtree, legend symbol) of
+# its two columns)
+_CONTROLLER = (
+    ("s", "measured", (("rho", "ρ"), ("lambda", "λ"))),
+    ("s_d", "filtered", (("rho", "ρ"), ("lambda", "λ"))),
+    ("nn_output", "nn", (("nn_u", "NN"), ("nn_r", "NN"))),
+    ("f_true", "f_true", (("nn_u", "f_u"), ("nn_r", "f_r"))),
+)
+
+# the time-series views, in tabs of two: (tab, ((entity subtree, title), ...))
+_TABS = (
+    ("LOS ρ, λ", (("rho", "ρ (m)"), ("lambda", "λ (deg)"))),
+    ("speeds u, r", (("u", "u (m/s)"), ("r", "r (rad/s)"))),
+    ("efforts τ", (("tau_u", "τ_u (N)"), ("tau_r", "τ_r (N·m)"))),
+    ("NN vs f_i", (("nn_u", "surge: NN output, f_u"), ("nn_r", "yaw: NN output, f_r"))),
+)
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    """What a recording holds and how it is drawn."""
+
+    rate_hz: float = 50.0  # decimation: the first sample of every 1/rate_hz s is kept
+    hull_length_m: float = 1.255  # CyberShip II, L of shared/reference/vessel_model.md
+    hull_beam_m: float = 0.29  # CyberShip II's beam (drawing only)
+    viewer_port: int = 9876  # --spawn: the viewer's gRPC port on 127.0.0.1
+    viewer_timeout_s: float = 20.0  # --spawn: for a new viewer to listen, for the last flush
+    application_id: str = "asv-formation"
+
+    def __post_init__(self) -> None:
+        for name in ("rate_hz", "hull_length_m", "hull_beam_m", "viewer_timeout_s"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ConfigError(f"recorder {name} must be finite and > 0, got {value}")
+
+
+def _decimate(t_s: FloatArray, rate_hz: float, last_tick: int | None) -> tuple[FloatArray, int]:
+    """(mask of the samples to keep, the last kept tick): sample i is kept when its tick
+    floor(t_i·rate_hz) is later than every tick before it, in this chunk or earlier ones
+    (a 1e-6 margin absorbs k·dt rounding), so consecutive chunks decimate as one run."""
+    ticks = np.floor(t_s * rate_hz + 1e-6).astype(np.int64)
+    start = np.iinfo(np.int64).min if last_tick is None else last_tick
+    before = np.maximum.accumulate(np.concatenate(([start], ticks[:-1])).astype(np.int64))
+    return ticks > before, int(max(start, ticks.max(initial=start)))
+
+
+def _to_map(ne: FloatArray) -> FloatArray:
+    """NED (north, east) (..., 2) to map coordinates (east, −north), float32."""
+    return np.stack((ne[..., 1], -ne[..., 0]), axis=-1).astype(np.float32)
+
+
+def _mix(color: Rgb, other: Rgb, fraction: float) -> Rgb:
+    r, g, b = (round((1 - fraction) * c + fraction * o) for c, o in zip(color, other, strict=True))
+    return (r, g, b)
+
+
+def _listening(port: int) -> bool:
+    try:
+        with socket.create_connection((VIEWER_HOST, port), timeout=0.2):
+            return True
+    except OSError:
+        return False
+
+
+def viewer_command(port: int) -> list[str]:
+    """The command that starts a Rerun viewer serving gRPC on 127.0.0.1:port only
+    (`rerun` binds 0.0.0.0 by default, and so does `rr.spawn`)."""
+    exe = shutil.which("rerun", path=str(Path(sys.executable).parent)) or shutil.which("rerun")
+    if exe is None:
+        raise ConfigError("--spawn: no `rerun` executable found (it comes with rerun-sdk)")
+    return [exe, "--bind", VIEWER_HOST, "--port", str(port), "--expect-data-soon"]
+
+
+class FormationRecorder:
+    """Writes one run's recording to `path` (None: no file) and, with `spawn`, streams
+    it to a Rerun viewer on 127.0.0.1 (the one listening on `config.viewer_port`, or a
+    new one, started detached so that it stays open after the run). A viewer that
+    cannot start, or goes away, costs a warning, never the file.
+
+    `log_plant` takes what the simulator knows, in consecutive chunks of steps;
+    `log_followers` and `log_follower` take what only the controllers know (every
+    follower at once, or one follower's values at a time, e.g. from telemetry with
+    t_s = time_boot_ms / 1000). Several processes may record the same run under the
+    same `recording_id` into their own files, merged afterwards with
+    `rerun rrd merge a.rrd b.rrd -o run.rrd`.
+    """
+
+    def __init__(
+        self,
+        path: Path | None,
+        scenario: Scenario,
+        recording_id: str,
+        spawn: bool = False,
+        config: RecorderConfig | None = None,
+    ) -> None:
+        self.scenario = scenario
+        self.config = config or RecorderConfig()
+        followers = scenario.followers
+        self._follower_ids = [v.id for v in followers]
+        self._follower_rows = np.array([scenario.index[v.id] for v in followers], dtype=int)
+        self._leader_rows = np.array([scenario.index[v.leader] for v in followers], dtype=int)
+        self._s_c = np.array([[v.range_m, v.bearing_rad] for v in followers]).reshape(-1, 2)
+        self._labels = [f"F{v.id}" if v.is_follower else f"L{v.id}" for v in scenario.vessels]
+        self._colors = [_PALETTE[k % len(_PALETTE)] for k in range(len(scenario.vessels))]
+        self._last_tick: dict[tuple[int | None, str], int] = {}
+        self._styled: set[str] = set()
+        self._closed = False
+        self.busy_s = 0.0  # wall time spent in log_plant, log_follower, flush and close
+        # the file and the viewer get a stream each (same recording id): a viewer that is
+        # closed or never came up costs a warning, never the file
+        self._file: rr.RecordingStream | None = None
+        self._viewer: rr.RecordingStream | None = None
+        self._viewer_proc: subprocess.Popen[bytes] | None = None
+        blueprint = self.blueprint()
+        if path is not None:
+            self._file = self._stream(recording_id)
+            self._file.save(path, default_blueprint=blueprint)
+        if spawn:
+            try:
+                self._viewer_proc = self._ensure_viewer()
+            except ConfigError as exc:  # no display, no executable: the file still gets it all
+                log.warning("%s; recording %s", exc, "to the file only" if path else "nothing")
+            else:
+                self._viewer = self._stream(recording_id)
+                url = f"rerun+http://{VIEWER_HOST}:{self.config.viewer_port}/proxy"
+                self._viewer.connect_grpc(url, default_blueprint=blueprint)
+        self._streams = [s for s in (self._file, self._viewer) if s is not None]
+        for stream in self._streams:
+            stream.send_recording_name(scenario.name)
+        self._log_map_styles()
+
+    # ------------------------------------------------------------------ set-up
+
+    def _stream(self, recording_id: str) -> rr.RecordingStream:
+        return rr.RecordingStream(self.config.application_id, recording_id=recording_id)
+
+    def _ensure_viewer(self) -> subprocess.Popen[bytes] | None:
+        """The viewer listening on 127.0.0.1:viewer_port: None if one already was, else
+        the one started here (detached)."""
+        port = self.config.viewer_port
+        if _listening(port):
+            return None
+        proc = subprocess.Popen(
+            viewer_command(port),
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,  # detached: the viewer stays open after the run
+        )
+        deadline = time.monotonic() + self.config.viewer_timeout_s
+        while not _listening(port):
+            if proc.poll() is not None:
+                raise ConfigError(f"--spawn: the Rerun viewer exited with code {proc.returncode}")
+            if time.monotonic() > deadline:
+                raise ConfigError(
+                    f"--spawn: no Rerun viewer listening on {VIEWER_HOST}:{port} after "
+                    f"{self.config.viewer_timeout_s:g} s"
+                )
+            time.sleep(0.05)
+        return proc
+
+    def blueprint(self) -> rrb.Blueprint:
+        """The map (trails up to the time cursor) beside tabs of time series, on `sim_time`."""
+        trails = rrb.VisibleTimeRanges(
+            timeline=TIMELINE,
+            start=rrb.TimeRangeBoundary.infinite(),
+            end=rrb.TimeRangeBoundary.cursor_relative(),
+        )
+        map_view = rrb.Spatial2DView(
+            name="formation (x east, y = −north: north up)",
+            origin="/map",
+            overrides={"/map/trails": trails},
+        )
+        tabs = rrb.Tabs(
+            *[
+                rrb.Vertical(
+                    *[
+                        rrb.TimeSeriesView(origin=f"/series/{leaf}", name=title)
+                        for leaf, title in views
+                    ],
+                    name=tab,
+                )
+                for tab, views in _TABS
+            ]
+        )
+        return rrb.Blueprint(
+            rrb.Horizontal(map_view, tabs, column_shares=[3, 2]),
+            rrb.TimePanel(timeline=TIMELINE),
+        )
+
+    def _log_map_styles(self) -> None:
+        """Colours, labels and sizes of the map entities, logged once as static components."""
+        rows = self._follower_rows
+        f_colors = [self._colors[i] for i in rows]
+        half_beam = self.config.hull_beam_m / 2
+        for path, style in (
+            (
+                "/map/hulls",
+                rr.Arrows2D.from_fields(
+                    colors=self._colors, labels=self._labels, radii=[half_beam], draw_order=30.0
+                ),
+            ),
+            (
+                "/map/trails",
+                rr.Points2D.from_fields(
+                    colors=self._colors, radii=[half_beam / 4], draw_order=10.0
+                ),
+            ),
+            (
+                "/map/los",
+                rr.Arrows2D.from_fields(colors=[_GREY], radii=[0.01], draw_order=20.0),
+            ),
+            (
+                "/map/targets",
+                rr.Points2D.from_fields(
+                    colors=f_colors,
+                    labels=[f"{self._labels[i]}*" for i in rows],
+                    radii=[half_beam],
+                    draw_order=25.0,
+                ),
+            ),
+        ):
+            self._log_static(path, style)
+
+    # ------------------------------------------------------------------ logging
+
+    @contextlib.contextmanager
+    def _busy(self) -> Iterator[None]:
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.busy_s += time.perf_counter() - start
+
+    def _send(self, path: str, t_s: FloatArray, columns: rr.ComponentColumnList) -> None:
+        index = [rr.TimeColumn(TIMELINE, duration=t_s)]
+        for stream in self._streams:
+            stream.send_columns(path, indexes=index, columns=columns)
+
+    def _log_static(self, path: str, style: rr.AsComponents) -> None:
+        for stream in self._streams:
+            stream.log(path, style, static=True)
+
+    def _scalars(
+        self, path: str, t_s: FloatArray, values: FloatArray, names: list[str], colors: list[Rgb]
+    ) -> None:
+        """values (K,) or (K, M): K rows of M instances, named in the legend on first use."""
+        if path not in self._styled:
+            self._log_static(path, rr.SeriesLines(names=names, colors=colors))
+            self._styled.add(path)
+        self._send(path, t_s, rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64)))
+
+    def _follower_style(
+        self, rows: FloatArray, symbol: str, kind: str
+    ) -> tuple[list[str], list[Rgb]]:
+        """Legend names and colours of a kind of follower series: shades of each one's colour."""
+        suffix, other, fraction = _KINDS[kind]
+        names = [f"{self._labels[i]} {symbol}{suffix}" for i in rows]
+        return names, [_mix(self._colors[i], other, fraction) for i in rows]
+
+    def _hulls(self, poses: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """(origins, vectors) (M, 2) in map coordinates of hull arrows, stern to bow, for
+        poses (M, ≥3) [x, y, ψ] of the hull's centre."""
+        heading = np.stack((np.cos(poses[:, 2]), np.sin(poses[:, 2])), axis=1)
+        bow_ne = self.config.hull_length_m * heading
+        return _to_map(poses[:, :2] - bow_ne / 2), _to_map(bow_ne)
+
+    def log_plant(self, t_s: FloatArray, states: FloatArray, tau: FloatArray) -> None:
+        """Log the simulator's truth for steps t_s (K,): states (K, N, 6) [x, y, ψ, u, v, r]
+        and applied tau (K, N, 2), vessels in scenario order.
+
+        Hulls, trails, u, r, τ of every vessel; for every follower its LOS line and
+        commanded formation point, ρ and λ of (8)-(9) from the true positions, and ρ_c,
+        λ_c. Call with consecutive chunks; each call ends with a flush, so a writer that
+        is killed keeps everything its completed calls logged.
+        """
+        t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+        states, tau = np.asarray(states), np.asarray(tau)
+        n = len(self._labels)
+        if states.shape != (len(t), n, 6) or tau.shape != (len(t), n, 2):
+            raise ValueError(
+                f"log_plant: states {states.shape}, tau {tau.shape} for {len(t)} steps "
+                f"of {n} vessels"
+            )
+        with self._busy():
+            keep, last = _decimate(t, self.config.rate_hz, self._last_tick.get((None, "plant")))
+            if keep.any():
+                self._log_plant_rows(t[keep], states[keep], tau[keep])
+            self._last_tick[(None, "plant")] = last
+            self._flush_file()
+
+    def _log_plant_rows(self, t: FloatArray, x: FloatArray, tau: FloatArray) -> None:
+        """The rows of log_plant that the decimation kept."""
+        per_row = np.full(len(t), len(self._labels))
+        origins, vectors = self._hulls(x.reshape(-1, 6))
+        hulls = rr.Arrows2D.columns(origins=origins, vectors=vectors).partition(per_row)
+        self._send("/map/hulls", t, hulls)
+        trails = _to_map(x[:, :, :2].reshape(-1, 2))
+        self._send("/map/trails", t, rr.Points2D.columns(positions=trails).partition(per_row))
+        for leaf, values in (
+            ("u", x[:, :, 3]),
+            ("r", x[:, :, 5]),
+            ("tau_u", tau[:, :, 0]),
+            ("tau_r", tau[:, :, 1]),
+        ):
+            self._scalars(f"/series/{leaf}", t, values, self._labels, self._colors)
+        if self._follower_ids:
+            self._log_geometry(t, x[:, :, :2])
+
+    def _log_geometry(self, t: FloatArray, ne: FloatArray) -> None:
+        """LOS lines, formation points, true ρ, λ and ρ_c, λ_c of every follower; ne (K, N, 2)."""
+        k, f = len(t), len(self._follower_ids)
+        per_row = np.full(k, f)
+        own = ne[:, self._follower_rows].reshape(-1, 2)
+        leader = ne[:, self._leader_rows].reshape(-1, 2)
+        s = los_measurement(own, leader).reshape(k, f, 2)  # (8)-(10)
+        s_c = np.broadcast_to(self._s_c, (k, f, 2)).reshape(-1, 2)
+        target = _to_map(formation_point(leader, s_c[:, 0], s_c[:, 1]))
+        los = rr.Arrows2D.columns(origins=_to_map(own), vectors=_to_map(leader - own))
+        self._send("/map/los", t, los.partition(per_row))
+        self._send("/map/targets", t, rr.Points2D.columns(positions=target).partition(per_row))
+        rows = self._follower_rows
+        for col, (leaf, symbol, scale) in enumerate((("rho", "ρ", 1.0), ("lambda", "λ", _DEG))):
+            for kind, values in (
+                ("true", s[:, :, col]),
+                ("command", np.broadcast_to(self._s_c[:, col], (k, f))),
+            ):
+                names, colors = self._follower_style(rows, symbol, kind)
+                self._scalars(f"/series/{leaf}/{kind}", t, values * scale, names, colors)
+
+    def log_follower(
+        self,
+        vessel_id: int,
+        t_s: FloatArray | float,
+        *,
+        s: FloatArray | None = None,
+        s_d: FloatArray | None = None,
+        nn_output: FloatArray | None = None,
+        f_true: FloatArray | None = None,
+    ) -> None:
+        """Log what one follower's controller knows at times t_s (K,) or at one time: any
+        of s (measured [ρ, λ]), s_d (filtered command [ρ_d, λ_d]), nn_output (Ŵᵀσ(V̂ᵀξ)
+        of (39), [surge, yaw]) and f_true (f_i of (38)), each (K, 2) or (2,); λ in rad.
+        Entities `/series/<quantity>/<kind>/<id>`. Each argument is decimated on its
+        own, so they may come in separate calls (e.g. one telemetry message each). Not
+        flushed: see `flush`.
+        """
+        if vessel_id not in self._follower_ids:
+            raise ValueError(f"log_follower: vessel {vessel_id} is not a follower")
+        t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+        given: dict[str, FloatArray] = {}
+        for name, values in (("s", s), ("s_d", s_d), ("nn_output", nn_output), ("f_true", f_true)):
+            if values is not None:
+                given[name] = np.asarray(values, dtype=np.float64).reshape(-1, 1, 2)
+                if len(given[name]) != len(t):
+                    raise ValueError(
+                        f"log_follower: {name} has {len(given[name])} rows for {len(t)} times"
+                    )
+        self._log_controller(vessel_id, [vessel_id], t, given)
+
+    def log_followers(
+        self,
+        t_s: FloatArray,
+        s: FloatArray | None = None,
+        s_d: FloatArray | None = None,
+        nn_output: FloatArray | None = None,
+        f_true: FloatArray | None = None,
+        follower_ids: Sequence[int] | None = None,
+    ) -> None:
+        """What `log_follower` takes, for every follower at once: arrays (K, F, 2), the
+        followers in the order of `follower_ids` (default: scenario order; in `asv-run`,
+        `RunRecord.follower_ids`). Entities `/series/<quantity>/<kind>`, one instance
+        per follower. Not flushed: see `flush`."""
+        ids = list(self._follower_ids if follower_ids is None else map(int, follower_ids))
+        if sorted(ids) != sorted(self._follower_ids):
+            raise ValueError(f"log_followers: followers {ids}, expected {self._follower_ids}")
+        t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+        given: dict[str, FloatArray] = {}
+        for name, values in (("s", s), ("s_d", s_d), ("nn_output", nn_output), ("f_true", f_true)):
+            if values is not None:
+                given[name] = np.asarray(values, dtype=np.float64)
+                if given[name].shape != (len(t), len(ids), 2):
+                    raise ValueError(
+                        f"log_followers: {name} {given[name].shape}, "
+                        f"expected ({len(t)}, {len(ids)}, 2)"
+                    )
+        self._log_controller(None, ids, t, given)
+
+    def _log_controller(
+        self, vessel_id: int | None, ids: list[int], t: FloatArray, given: dict[str, FloatArray]
+    ) -> None:
+        """Send the controller quantities `given` (K, len(ids), 2) of followers `ids`:
+        entities per follower (`vessel_id`) or for all of them (None)."""
+        rows = np.array([self.scenario.index[vid] for vid in ids], dtype=int)
+        suffix = "" if vessel_id is None else f"/{vessel_id}"
+        with self._busy():
+            for name, kind, leaves in _CONTROLLER:
+                if name not in given:
+                    continue
+                key = (vessel_id, name)
+                keep, last = _decimate(t, self.config.rate_hz, self._last_tick.get(key))
+                if keep.any():
+                    for col, (leaf, symbol) in enumerate(leaves):
+                        names, colors = self._follower_style(rows, symbol, kind)
+                        values = given[name][keep, :, col] * (_DEG if leaf == "lambda" else 1.0)
+                        path = f"/series/{leaf}/{kind}{suffix}"
+                        self._scalars(path, t[keep], values, names, colors)
+                self._last_tick[key] = last
+
+    def _flush_file(self) -> None:
+        if self._file is not None:
+            self._file.flush()
+
+    def flush(self) -> None:
+        """Write everything logged so far to the file (blocks until it is written; the
+        viewer takes its data as it comes)."""
+        with self._busy():
+            self._flush_file()
+
+    def close(self) -> None:
+        """Flush and close: the file gets its footer. Safe to call twice."""
+        if self._closed:
+            return
+        self._closed = True
+        with self._busy():
+            if self._file is not None:
+                self._file.flush()
+                self._file.disconnect()
+            if self._viewer is not None:
+                try:
+                    self._viewer.flush(timeout_sec=self.config.viewer_timeout_s)
+                except RuntimeError as exc:  # the viewer was closed, or never came up
+                    log.warning(
+                        "Rerun viewer on %s:%d: %s", VIEWER_HOST, self.config.viewer_port, exc
+                    )
+                self._viewer.disconnect()
+        if self._viewer_proc is not None:
+            self._viewer_proc.poll()  # reaped if it has exited; a live viewer stays open
+
+    def __enter__(self) -> FormationRecorder:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+def add_recording_options(p: argparse.ArgumentParser) -> None:
+    """--spawn, --no-rrd, --recording-id: the recording options of asv-run and asv-sim."""
+    p.add_argument(
+        "--spawn",
+        action="store_true",
+        help="open a Rerun viewer (gRPC on 127.0.0.1 only) and stream the run to it",
+    )
+    p.add_argument("--no-rrd", action="store_true", help=f"do not write {RRD_NAME}")
+    p.add_argument(
+        "--recording-id",
+        default=None,
+        help="Rerun recording id (a new UUID); processes recording one run share it",
+    )
+
+
+def recorder_from_args(
+    args: argparse.Namespace, scenario: Scenario, out: Path
+) -> FormationRecorder | None:
+    """The recorder that the options of `add_recording_options` ask for, writing
+    out/formation.rrd; None with --no-rrd and no --spawn."""
+    if args.no_rrd and not args.spawn:
+        return None
+    return FormationRecorder(
+        None if args.no_rrd else out / RRD_NAME,
+        scenario,
+        args.recording_id or str(uuid.uuid4()),
+        spawn=args.spawn,
+    )
