@@ -1,8 +1,11 @@
 """The controllers of a set of vessels of one scenario, stepped together.
 
-The in-process runner builds one `FleetControl` for every vessel of a scenario;
-an autopilot process builds one for its single vessel. Both then call `step`
-with the same inputs, so the two stacks run the same maths.
+The in-process runner builds one `FleetControl` for every vessel of a scenario (or, for a
+batch, one for every vessel of every run of the batch: `FleetControl.stacked`); an
+autopilot process builds one for its single vessel and calls `step`. The in-process
+runner calls the same compiled kernels (`measure`, `formation_kernel`, `leader_kernel`)
+from its compiled loop, with the inputs `kernel_inputs` and `kernel_state` give, so the
+two stacks run the same maths (tests/test_batch.py checks the two step for step).
 
 Timing (the contract both stacks keep): the command for step k uses the
 vessel's own state at step k and its leader's position at step k − 1 (at step 0,
@@ -12,14 +15,18 @@ from the leader to the follower.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from autopilot.formation_controller import FormationController, FormationOutput, FormationState
 from autopilot.gains import FormationGains, LeaderGains
 from autopilot.leader import LeaderAutopilot, LeaderOutput, LeaderState, PathGeometry
-from autopilot.los import los_measurement, wrap_angle
+from autopilot.los import los_measurement, wrap
+from vehicle_sim.errors import ConfigError
 from vehicle_sim.model import FloatArray
 from vehicle_sim.scenario import ControllerKind, Scenario, VesselSpec
 
@@ -32,8 +39,24 @@ class FleetStep:
     s_d: FloatArray  # (F, 2) the filtered command in force at this step
 
 
+@njit(cache=True)
+def measure(follower_ne: FloatArray, leader_ne: FloatArray, noise: FloatArray) -> FloatArray:
+    """The LOS measurement s = [ρ, λ] of (8)-(10) of F followers; `noise` (F, 2), unless it
+    has no rows, is added to it (λ wrapped): the in-process runner's noise model."""
+    s = los_measurement(follower_ne, leader_ne)
+    if noise.shape[0]:
+        for f in range(s.shape[0]):
+            s[f, 0] += noise[f, 0]
+            s[f, 1] = wrap(s[f, 1] + noise[f, 1])
+    return s
+
+
 class FleetControl:
-    """Formation controllers of the followers and autopilots of the leaders among `vessels`."""
+    """Formation controllers of the followers and autopilots of the leaders among `vessels`.
+
+    `vessels` are the rows of the states `step` takes. A fleet built by `stacked` holds
+    several independent copies of a formation (the runs of a batch) as one set of rows.
+    """
 
     def __init__(
         self,
@@ -42,16 +65,39 @@ class FleetControl:
         gains: FormationGains,
         leader_gains: LeaderGains | None = None,
     ) -> None:
+        self._build(scenario, [(vessels, gains)], leader_gains)
+
+    @classmethod
+    def stacked(
+        cls,
+        copies: Sequence[tuple[Scenario, FormationGains]],
+        leader_gains: LeaderGains | None = None,
+    ) -> FleetControl:
+        """Every vessel of every scenario of `copies`, each copy with its own gains: row
+        b·n + i is vessel i of copy b. The scenarios differ at most in their vessels' start
+        poses (model, limits and formation are the first one's)."""
+        fleet = cls.__new__(cls)
+        fleet._build(copies[0][0], [(sc.vessels, g) for sc, g in copies], leader_gains)
+        return fleet
+
+    def _build(
+        self,
+        scenario: Scenario,
+        copies: Sequence[tuple[tuple[VesselSpec, ...], FormationGains]],
+        leader_gains: LeaderGains | None,
+    ) -> None:
         self.scenario = scenario
-        self.vessels = vessels
-        self.followers = tuple(v for v in vessels if v.is_follower)
-        self.leaders = tuple(v for v in vessels if not v.is_follower)
-        position = {v.id: k for k, v in enumerate(vessels)}
-        self.follower_rows = np.array([position[v.id] for v in self.followers], dtype=int)
-        self.leader_rows = [position[v.id] for v in self.leaders]
+        self.vessels = tuple(v for vessels, _ in copies for v in vessels)
+        rows = range(len(self.vessels))
+        follower_rows = [k for k in rows if self.vessels[k].is_follower]
+        leader_rows = [k for k in rows if not self.vessels[k].is_follower]
+        self.followers = tuple(self.vessels[k] for k in follower_rows)
+        self.leaders = tuple(self.vessels[k] for k in leader_rows)
+        self.follower_rows = np.array(follower_rows, dtype=np.int64)
+        self.leader_rows = np.array(leader_rows, dtype=np.int64)
         self.s_c = np.array([[v.range_m, v.bearing_rad] for v in self.followers]).reshape(-1, 2)
         self.formation = FormationController(
-            gains,
+            copies[0][1],
             scenario.limits,
             scenario.model,
             model_based=np.array(
@@ -61,21 +107,29 @@ class FleetControl:
                 [v.controller is ControllerKind.NN_DSC_OBSERVER for v in self.followers],
                 dtype=bool,
             ),
+            row_gains=[g for vessels, g in copies for v in vessels if v.is_follower],
         )
-        lg = leader_gains or LeaderGains()
-        self.leader_autopilots = [
-            LeaderAutopilot(
-                PathGeometry(v.path, np.array([[v.north_m, v.east_m]]), np.array([v.yaw_rad])),
-                lg,
-                scenario.limits,
-                scenario.model,
-            )
-            for v in self.leaders
-            if v.path is not None
-        ]
+        paths = [v.path for v in self.leaders if v.path is not None]
+        if len(paths) != len(self.leaders):
+            raise ValueError("every leader needs a path")
+        self.leader_autopilot = LeaderAutopilot(
+            PathGeometry(
+                paths,
+                np.array([[v.north_m, v.east_m] for v in self.leaders]),
+                np.array([v.yaw_rad for v in self.leaders]),
+            ),
+            leader_gains or LeaderGains(),
+            scenario.limits,
+            scenario.model,
+        )
         self.formation_state: FormationState | None = None
-        self.leader_states: list[LeaderState] = [a.initial_state(1) for a in self.leader_autopilots]
+        self.leader_states: list[LeaderState] = self._initial_leader_states()
         self.last_leader_outputs: list[LeaderOutput] = []
+
+    def _initial_leader_states(self) -> list[LeaderState]:
+        """One LeaderState (of one row) per leader, in `leaders` order."""
+        zero = self.leader_autopilot.initial_state().as_tuple()
+        return [LeaderState(*(x[k : k + 1] for x in zero)) for k in range(len(self.leaders))]
 
     def warm_up(self, dt_s: float) -> None:
         """One throw-away step from the start poses, then reset: compiles (or loads from
@@ -89,7 +143,72 @@ class FleetControl:
     def reset(self) -> None:
         """Back to a clean state: the next step initialises every filter anew."""
         self.formation_state = None
-        self.leader_states = [a.initial_state(1) for a in self.leader_autopilots]
+        self.leader_states = self._initial_leader_states()
+
+    def set_gains(self, gains: FormationGains) -> None:
+        """New gains for every follower, in force from the next step; the controllers'
+        states (filters, ϱ̂, Ŵ, V̂, the observer) are kept. `seed` and `v_init_std` act at
+        the next reset. The number of hidden neurons cannot change (Ŵ and V̂ are kept)."""
+        if gains.hidden_neurons != self.formation.gains.hidden_neurons:
+            raise ConfigError(
+                "hidden_neurons cannot change while the controller runs "
+                f"({self.formation.gains.hidden_neurons} -> {gains.hidden_neurons})"
+            )
+        old = self.formation
+        self.formation = FormationController(
+            gains, old.limits, old.model, old.model_based, old.observer
+        )
+
+    def set_command(self, follower_row: int, range_m: float, bearing_rad: float) -> None:
+        """A new command s_c = (ρ_c, λ_c) for follower `follower_row` (its index in
+        `followers`); s_d follows it through the command filter s_d = c/(s + c)·s_c."""
+        if not 0 <= follower_row < len(self.followers):
+            raise IndexError(f"no follower row {follower_row} ({len(self.followers)} followers)")
+        if not (math.isfinite(range_m) and range_m > 0 and math.isfinite(bearing_rad)):
+            raise ConfigError(
+                f"a command needs a finite range > 0 and a finite bearing, got "
+                f"{range_m} m, {bearing_rad} rad"
+            )
+        s_c = self.s_c.copy()
+        s_c[follower_row] = range_m, bearing_rad
+        self.s_c = s_c
+
+    def start(self, own: FloatArray, s: FloatArray) -> None:
+        """Initialise the formation controller from own states (N, 6) and the first
+        measurement s (F, 2), unless it runs already."""
+        if self.formation_state is None:
+            f_own = own[self.follower_rows]
+            ids = np.array([v.id for v in self.followers], dtype=int)
+            self.formation_state = self.formation.initial_state(
+                f_own[:, 2], f_own[:, 3:], s, self.s_c, ids
+            )
+
+    def kernel_inputs(self) -> tuple[tuple[object, ...], tuple[object, ...]]:
+        """The constant arguments of the kernels as they stand: those of `formation_kernel`
+        before the state (gains, params, model_based, observer) with (follower_rows, s_c),
+        and (leaders, leader_rows) for `leader_kernel`."""
+        ctl = self.formation
+        return (
+            ctl.gain_rows,
+            ctl.model.params,
+            ctl.model_based,
+            ctl.observer,
+            self.follower_rows,
+            self.s_c,
+        ), (self.leader_autopilot.kernel, self.leader_rows)
+
+    def kernel_state(self) -> tuple[tuple[FloatArray, ...], tuple[FloatArray, ...]]:
+        """The states the kernels take: the formation controller's (after `start`) and the
+        leaders' (stacked)."""
+        assert self.formation_state is not None, "start() first"
+        return self.formation_state.as_tuple(), self._leader_state().as_tuple()
+
+    def _leader_state(self) -> LeaderState:
+        states = self.leader_states
+        if not states:
+            return self.leader_autopilot.initial_state()
+        columns = zip(*(st.as_tuple() for st in states), strict=True)
+        return LeaderState(*(np.concatenate(x) for x in columns))
 
     def step(
         self,
@@ -103,34 +222,32 @@ class FleetControl:
         `s_noise` (F, 2), if given, is added to the LOS measurement [ρ m, λ rad]: the
         in-process runner's measurement-noise model.
         """
+        own = np.ascontiguousarray(own, dtype=float)
+        s = measure(
+            np.ascontiguousarray(own[self.follower_rows, :2]),
+            np.ascontiguousarray(leader_ne, dtype=float).reshape(-1, 2),
+            np.zeros((0, 2)) if s_noise is None else np.ascontiguousarray(s_noise, dtype=float),
+        )
+        self.start(own, s)
+        assert self.formation_state is not None
+        s_d = self.formation_state.s_d
         tau = np.zeros((len(self.vessels), 2))
         out: FormationOutput | None = None
-        s = np.zeros((0, 2))
-        s_d = np.zeros((0, 2))
         if self.followers:
             f_own = own[self.follower_rows]
-            s = los_measurement(f_own[:, :2], leader_ne)  # (8)-(10)
-            if s_noise is not None:
-                s = s + s_noise
-                s[:, 1] = wrap_angle(s[:, 1])
-            psi, nu = f_own[:, 2], f_own[:, 3:]
-            if self.formation_state is None:
-                ids = np.array([v.id for v in self.followers])
-                self.formation_state = self.formation.initial_state(psi, nu, s, self.s_c, ids)
-            s_d = self.formation_state.s_d
             self.formation_state, out = self.formation.step(
-                self.formation_state, psi, nu, s, self.s_c, dt_s
+                self.formation_state, f_own[:, 2], f_own[:, 3:], s, self.s_c, dt_s
             )
             tau[self.follower_rows] = out.tau
-        outputs = []
-        for k, (row, autopilot) in enumerate(
-            zip(self.leader_rows, self.leader_autopilots, strict=True)
-        ):
-            x = own[row : row + 1]
-            self.leader_states[k], lo = autopilot.step(
-                self.leader_states[k], x[:, :2], x[:, 2], x[:, 3:], dt_s
+        if self.leaders:
+            l_own = own[self.leader_rows]
+            state, lo = self.leader_autopilot.step(
+                self._leader_state(), l_own[:, :2], l_own[:, 2], l_own[:, 3:], dt_s
             )
-            tau[row] = lo.tau[0]
-            outputs.append(lo)
-        self.last_leader_outputs = outputs
+            tau[self.leader_rows] = lo.tau
+            rows = [slice(k, k + 1) for k in range(len(self.leaders))]
+            self.leader_states = [LeaderState(*(x[r] for x in state.as_tuple())) for r in rows]
+            self.last_leader_outputs = [
+                LeaderOutput(lo.tau[r], lo.heading_ref_rad[r], lo.cross_track_m[r]) for r in rows
+            ]
         return FleetStep(tau=tau, followers=out, s=s, s_d=s_d)

@@ -24,11 +24,14 @@ and ϱ̂ of (20) is not adapted (it stays at ϱ̂(0) = 0).
 
 The step is one compiled (numba) kernel, a loop over followers, so that F = 1
 costs microseconds, not the per-call overhead of dozens of small array operations.
+Gains are per follower (one row of a structured array each): the followers of the runs
+of a batch, each with its own gains, are rows of the same kernel call.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -36,13 +39,15 @@ import numpy as np
 from numba import njit
 
 from autopilot.gains import FormationGains
+from autopilot.los import wrap
 from vehicle_sim.model import ActuatorLimits, FloatArray, ModelParams, VesselModel, hull_force
 
 XI_DIM = 8  # ξ = [u, v, r, u_e, r_e, u̇_d, ṙ_d, 1] of (38)
 
 
 class _Gains(NamedTuple):
-    """FormationGains and actuator limits flattened for the kernel."""
+    """FormationGains and actuator limits flattened for the kernel: the fields of one row
+    of the structured array `_GAIN_ROW` (the kernel reads them by name, g.k_s1)."""
 
     c: float
     k_s1: float
@@ -78,6 +83,62 @@ class _Gains(NamedTuple):
     m32_over_m22: float
 
 
+_GAIN_ROW = np.dtype(
+    [
+        (name, np.bool_ if kind is bool else np.float64)
+        for name, kind in _Gains.__annotations__.items()
+    ]
+)
+
+
+def _kernel_gains(gains: FormationGains, limits: ActuatorLimits, model: VesselModel) -> _Gains:
+    return _Gains(
+        c=gains.command_filter_c,
+        k_s1=gains.k_s[0],
+        k_s2=gains.k_s[1],
+        gamma_varrho=gains.gamma_varrho,
+        k_varrho=gains.k_varrho,
+        delta1=gains.delta[0],
+        delta2=gains.delta[1],
+        gamma1=gains.gamma1_s,
+        gamma2=gains.gamma2_s,
+        gamma3=gains.gamma3_s,
+        k_r=gains.k_r,
+        k_nu1=gains.k_nu[0],
+        k_nu2=gains.k_nu[1],
+        gamma_w=gains.gamma_w,
+        gamma_v=gains.gamma_v,
+        k_w=gains.k_w,
+        k_v=gains.k_v,
+        k_h=gains.k_h,
+        pch1=gains.pch_inertia[0],
+        pch2=gains.pch_inertia[1],
+        reverse_surge=gains.reverse_surge,
+        deadband=gains.omega_deadband_m_s,
+        l1_1=gains.eso_l1[0],
+        l1_2=gains.eso_l1[1],
+        l2_1=gains.eso_l2[0],
+        l2_2=gains.eso_l2[1],
+        tau_u_min=limits.surge_force_min_n,
+        tau_u_max=limits.surge_force_max_n,
+        tau_r_max=limits.yaw_moment_max_nm,
+        m11=model.m11,
+        m33_bar=model.m33_bar,
+        m32_over_m22=model.m32 / model.m22,
+    )
+
+
+def _gain_table(
+    gains: Sequence[FormationGains], limits: ActuatorLimits, model: VesselModel
+) -> FloatArray:
+    """The kernels' gains of F followers, (F,) of dtype `_GAIN_ROW`: gains[f] for follower f."""
+    distinct: dict[FormationGains, _Gains] = {}  # a batch's followers share a few gains
+    for g in gains:
+        if g not in distinct:
+            distinct[g] = _kernel_gains(g, limits, model)
+    return np.array([tuple(distinct[g]) for g in gains], dtype=_GAIN_ROW).reshape(len(gains))
+
+
 @dataclass(frozen=True)
 class FormationState:
     """Internal states of F followers' controllers."""
@@ -92,6 +153,20 @@ class FormationState:
     s_hat: FloatArray  # (F, 2) ŝ = [ρ̂, λ̂] of (O1), λ̂ wrapped (observer followers only)
     delta_l_hat: FloatArray  # (F, 2) Δ̂_L of (O2), m/s (observer followers only)
 
+    def as_tuple(self) -> tuple[FloatArray, ...]:
+        """The arrays in field order, as `formation_kernel` takes them."""
+        return (
+            self.s_d,
+            self.varrho_hat,
+            self.psi_d,
+            self.u_d,
+            self.r_d,
+            self.w_hat,
+            self.v_hat,
+            self.s_hat,
+            self.delta_l_hat,
+        )
+
 
 @dataclass(frozen=True)
 class FormationOutput:
@@ -104,11 +179,6 @@ class FormationOutput:
     nn_output: FloatArray  # (F, 2) Ŵᵀσ(V̂ᵀξ), the NN's estimate of f_i of (38)
     nu_d_dot: FloatArray  # (F, 2) [u̇_d, ṙ_d] of (23), (30), as in ξ and (54)
     delta_hat: FloatArray  # (F, 2) Δ̂ of (O3) at this step (0 for the robust law (19))
-
-
-@njit(cache=True)
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 @njit(cache=True)
@@ -129,9 +199,9 @@ def _virtual(
     Returns s_e (2), ṡ_d (2), the derivative of ϱ̂ (2), ψ̄ and ū.
     """
     se0 = rho - s_d[0]  # (15)
-    se1 = _wrap(lam - s_d[1])
+    se1 = wrap(lam - s_d[1])
     sd_dot0 = g.c * (s_c[0] - s_d[0])  # ṡ_d of s_d = c/(s + c)·s_c
-    sd_dot1 = g.c * _wrap(s_c[1] - s_d[1])
+    sd_dot1 = g.c * wrap(s_c[1] - s_d[1])
     if observer:
         # (O4): ω̄ = B̂⁻¹(ṡ_d − k_s ŝ_e) − Δ̂_L, B̂⁻¹ = diag(−1, −ρ̂); ϱ̂ stays at ϱ̂(0) = 0
         w0 = -(sd_dot0 - g.k_s1 * se0) - delta_l_hat[0]
@@ -147,7 +217,7 @@ def _virtual(
         vr_dot0 = g.gamma_varrho * (y0 * seb0 - g.k_varrho * varrho_hat[0])
         vr_dot1 = g.gamma_varrho * (y1 * seb1 - g.k_varrho * varrho_hat[1])
     # (21), unwrapped against ψ_ref (controller_notes pitfall 2)
-    offset = _wrap(lam + math.atan2(w1, w0) - psi_ref)
+    offset = wrap(lam + math.atan2(w1, w0) - psi_ref)
     if g.reverse_surge and abs(offset) > 0.5 * math.pi:
         offset -= math.copysign(math.pi, offset)  # the other root of (21)-(22): ū < 0
     if math.hypot(w0, w1) < g.deadband:
@@ -176,7 +246,7 @@ def _eso(
     om0, om1 = u * c, u * sn  # ω of (12), u signed: it holds when ū < 0 too
     dv0, dv1 = -v * sn, v * c  # Δ_v, the own-sway bracket of (13)
     e0 = rho - s_hat[0]
-    e1 = _wrap(lam - s_hat[1])
+    e1 = wrap(lam - s_hat[1])
     # (O1) with B = diag(−1, −1/ρ); (O2) with B⁻¹ = diag(−1, −ρ)
     sh_dot0 = -(om0 + dv0 + delta_l_hat[0]) + g.l1_1 * e0
     sh_dot1 = -(om1 + dv1 + delta_l_hat[1]) / rho + g.l1_2 * e1
@@ -186,7 +256,7 @@ def _eso(
 
 @njit(cache=True)
 def _initial_filters(
-    g: _Gains,
+    gains: FloatArray,
     psi: FloatArray,
     s: FloatArray,
     s_c: FloatArray,
@@ -198,17 +268,18 @@ def _initial_filters(
     n = psi.shape[0]
     psi_d, u_d, r_d = np.empty(n), np.empty(n), np.empty(n)
     for f in range(n):
+        g = gains[f]
         v = _virtual(
             g, s[f, 0], s[f, 1], s[f], s_c[f], varrho_hat[f], observer[f], delta_l_hat[f], psi[f]
         )
         psi_d[f], u_d[f] = v[6], v[7]
-        r_d[f] = -g.k_r * _wrap(psi[f] - v[6])  # (29) with ψ̇_d(0) = 0
+        r_d[f] = -g.k_r * wrap(psi[f] - v[6])  # (29) with ψ̇_d(0) = 0
     return psi_d, u_d, r_d
 
 
 @njit(cache=True)
-def _step(
-    g: _Gains,
+def formation_kernel(
+    gains: FloatArray,
     p: ModelParams,
     model_based: FloatArray,
     observer: FloatArray,
@@ -227,6 +298,8 @@ def _step(
     s_c: FloatArray,
     dt: float,
 ):
+    """One control step of F followers, FormationController.step's kernel: the state at
+    the next step (the fields of FormationState), then the outputs (FormationOutput's)."""
     n, neurons = w_hat.shape[0], w_hat.shape[1]
     s_d_n, varrho_n = np.empty_like(s_d), np.empty_like(varrho_hat)
     s_hat_n, delta_l_n = s_hat.copy(), delta_l_hat.copy()
@@ -243,6 +316,7 @@ def _step(
     xi = np.empty(XI_DIM)
     z, sig, sigp = np.empty(neurons), np.empty(neurons), np.empty(neurons)
     for f in range(n):
+        g = gains[f]
         # (O4) runs on the observer's ŝ, (19) on the measured s
         obs = s_hat[f] if observer[f] else s[f]
         se0, se1, sdd0, sdd1, vrd0, vrd1, psi_bar, u_bar = _virtual(
@@ -258,7 +332,7 @@ def _step(
         )
         psi_d_dot = (psi_bar - psi_d[f]) / g.gamma1  # (23)
         u_d_dot = (u_bar - u_d[f]) / g.gamma2  # (23)
-        psi_e = _wrap(psi[f] - psi_d[f])  # (24)
+        psi_e = wrap(psi[f] - psi_d[f])  # (24)
         r_bar = psi_d_dot - g.k_r * psi_e  # (29)
         r_d_dot = (r_bar - r_d[f]) / g.gamma3  # (30)
         u, v, r = nu[f, 0], nu[f, 1], nu[f, 2]
@@ -316,7 +390,7 @@ def _step(
                 g, s[f, 0], s[f, 1], psi[f], u, v, s_hat[f], delta_l_hat[f]
             )
             s_hat_n[f, 0] = s_hat[f, 0] + dt * shd0
-            s_hat_n[f, 1] = _wrap(s_hat[f, 1] + dt * shd1)
+            s_hat_n[f, 1] = wrap(s_hat[f, 1] + dt * shd1)
             delta_l_n[f, 0] = delta_l_hat[f, 0] + dt * dld0
             delta_l_n[f, 1] = delta_l_hat[f, 1] + dt * dld1
         psi_d_n[f] = psi_d[f] + dt * psi_d_dot
@@ -335,12 +409,13 @@ def _step(
 
 
 class FormationController:
-    """The control law of F followers with common gains, limits and nominal model.
+    """The control law of F followers with common limits and nominal model.
 
     `model_based[f]` selects (54) instead of (41) for follower f; both share the
     kinematic part (19)-(30) and the pseudo-control hedging. `observer[f]` (default:
     nobody) selects the kinematic law (O1)-(O4) instead of (19)-(20) for follower f;
-    (21)-(30) and the kinetic law are unchanged.
+    (21)-(30) and the kinetic law are unchanged. `row_gains[f]` (default: `gains` for
+    everyone) are follower f's gains; all must have `gains.hidden_neurons`.
     """
 
     def __init__(
@@ -350,6 +425,7 @@ class FormationController:
         model: VesselModel,
         model_based: FloatArray,
         observer: FloatArray | None = None,
+        row_gains: Sequence[FormationGains] | None = None,
     ) -> None:
         self.gains = gains
         self.limits = limits
@@ -362,40 +438,12 @@ class FormationController:
         )
         if self.observer.shape != self.model_based.shape:
             raise ValueError("model_based and observer need one entry per follower")
-        self._g = _Gains(
-            c=gains.command_filter_c,
-            k_s1=gains.k_s[0],
-            k_s2=gains.k_s[1],
-            gamma_varrho=gains.gamma_varrho,
-            k_varrho=gains.k_varrho,
-            delta1=gains.delta[0],
-            delta2=gains.delta[1],
-            gamma1=gains.gamma1_s,
-            gamma2=gains.gamma2_s,
-            gamma3=gains.gamma3_s,
-            k_r=gains.k_r,
-            k_nu1=gains.k_nu[0],
-            k_nu2=gains.k_nu[1],
-            gamma_w=gains.gamma_w,
-            gamma_v=gains.gamma_v,
-            k_w=gains.k_w,
-            k_v=gains.k_v,
-            k_h=gains.k_h,
-            pch1=gains.pch_inertia[0],
-            pch2=gains.pch_inertia[1],
-            reverse_surge=gains.reverse_surge,
-            deadband=gains.omega_deadband_m_s,
-            l1_1=gains.eso_l1[0],
-            l1_2=gains.eso_l1[1],
-            l2_1=gains.eso_l2[0],
-            l2_2=gains.eso_l2[1],
-            tau_u_min=limits.surge_force_min_n,
-            tau_u_max=limits.surge_force_max_n,
-            tau_r_max=limits.yaw_moment_max_nm,
-            m11=model.m11,
-            m33_bar=model.m33_bar,
-            m32_over_m22=model.m32 / model.m22,
-        )
+        self.row_gains = (gains,) * self.count if row_gains is None else tuple(row_gains)
+        if len(self.row_gains) != self.count:
+            raise ValueError("row_gains needs one entry per follower")
+        if any(g.hidden_neurons != gains.hidden_neurons for g in self.row_gains):
+            raise ValueError("every follower's NN needs the same number of hidden neurons")
+        self.gain_rows = _gain_table(self.row_gains, limits, model)
 
     @property
     def count(self) -> int:
@@ -416,16 +464,17 @@ class FormationController:
         r_d(0) = r̄(0): see controller_notes.md, pitfalls 1 and 7. The observer
         starts at ŝ(0) = s(0) and Δ̂_L(0) = 0: the leader starts at rest, where Δ_L = 0.
         """
-        g = self.gains
-        n, neurons = self.count, g.hidden_neurons
+        n, neurons = self.count, self.gains.hidden_neurons
         v_hat = np.empty((n, XI_DIM, neurons))
-        for f, vessel_id in enumerate(np.asarray(vessel_ids, dtype=int)):
+        for f, (g, vessel_id) in enumerate(
+            zip(self.row_gains, np.asarray(vessel_ids, dtype=int), strict=True)
+        ):
             rng = np.random.default_rng([g.seed, int(vessel_id)])
             v_hat[f] = g.v_init_std * rng.standard_normal((XI_DIM, neurons))
         s = np.array(s, dtype=float)
         varrho_hat, delta_l_hat = np.zeros((n, 2)), np.zeros((n, 2))
         psi_d, u_d, r_d = _initial_filters(
-            self._g,
+            self.gain_rows,
             np.asarray(psi, dtype=float),
             s,
             np.asarray(s_c, dtype=float),
@@ -455,20 +504,12 @@ class FormationController:
         dt_s: float,
     ) -> tuple[FormationState, FormationOutput]:
         """One control step from own yaw ψ (F,), own ν (F, 3) and measured s (F, 2)."""
-        out = _step(
-            self._g,
+        out = formation_kernel(
+            self.gain_rows,
             self.model.params,
             self.model_based,
             self.observer,
-            state.s_d,
-            state.varrho_hat,
-            state.psi_d,
-            state.u_d,
-            state.r_d,
-            state.w_hat,
-            state.v_hat,
-            state.s_hat,
-            state.delta_l_hat,
+            *state.as_tuple(),
             np.ascontiguousarray(psi, dtype=float),
             np.ascontiguousarray(nu, dtype=float),
             np.ascontiguousarray(s, dtype=float),

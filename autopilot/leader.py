@@ -1,6 +1,7 @@
 """The leader's guidance: a path (line, sinusoid, circle, waypoints) followed by LOS
 path-following guidance and a speed/heading autopilot. Pure maths, vectorised over
-L leaders that follow copies of one path (each from its own start pose).
+L leaders, each on its own path from its own start pose; the step is a compiled (numba)
+kernel, so that the in-process runner can call it inside its compiled loop.
 
 Every path starts at the leader's initial position and heading χ0 (so it starts on
 its path) and is a curve c(a) in NED, a being the path parameter; the leader tracks
@@ -10,12 +11,16 @@ the closest point by one Gauss-Newton step per control step and steers to
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
+from numba import njit
 
 from autopilot.gains import LeaderGains
-from autopilot.los import wrap_angle
+from autopilot.los import wrap
 from vehicle_sim.model import ActuatorLimits, FloatArray, VesselModel, damping
 
 
@@ -53,57 +58,157 @@ class WaypointPath:
 
 Path = LinePath | SinePath | CirclePath | WaypointPath
 
+_LINE, _SINE, _CIRCLE, _WAYPOINTS = 0, 1, 2, 3
+
 
 class PathGeometry:
-    """c(a) and c'(a) of one path for L leaders with start positions p0 (L, 2), headings χ0 (L,)."""
+    """c(a) and c'(a) of L leaders' paths, leader l on paths[l] from its start position
+    p0[l] (L, 2) and heading χ0[l] (L,), as the arrays the compiled step reads."""
 
-    def __init__(self, path: Path, p0: FloatArray, chi0: FloatArray) -> None:
-        self.path = path
-        self.p0 = np.asarray(p0, dtype=float)
+    def __init__(self, paths: Sequence[Path], p0: FloatArray, chi0: FloatArray) -> None:
+        self.paths = tuple(paths)
+        n = len(self.paths)
+        self.p0 = np.asarray(p0, dtype=float).reshape(n, 2)
+        chi0 = np.asarray(chi0, dtype=float).reshape(n)
         self.t0 = np.stack((np.cos(chi0), np.sin(chi0)), axis=1)  # along the initial heading
         self.n0 = np.stack((-np.sin(chi0), np.cos(chi0)), axis=1)  # to starboard
-        if isinstance(path, WaypointPath):
-            pts = np.concatenate(
-                (
-                    self.p0[:, None, :],
-                    np.broadcast_to(path.waypoints_ne, (len(self.p0), len(path.waypoints_ne), 2)),
-                ),
-                axis=1,
-            )
-            seg = np.diff(pts, axis=1)
-            length = np.hypot(seg[..., 0], seg[..., 1])
-            self._pts = pts
-            self._seg_dir = seg / length[..., None]
-            self._cum = np.concatenate(
-                (np.zeros((len(self.p0), 1)), np.cumsum(length, axis=1)), axis=1
-            )
-
-    def point_and_tangent(self, a: FloatArray) -> tuple[FloatArray, FloatArray]:
-        p = self.path
-        if isinstance(p, LinePath):
-            return self.p0 + a[:, None] * self.t0, self.t0
-        if isinstance(p, SinePath):
-            k = 2.0 * np.pi / p.wavelength_m
-            off = p.amplitude_m * np.sin(k * a)
-            d_off = p.amplitude_m * k * np.cos(k * a)
-            return (
-                self.p0 + a[:, None] * self.t0 + off[:, None] * self.n0,
-                self.t0 + d_off[:, None] * self.n0,
-            )
-        if isinstance(p, CirclePath):
-            phi = a / p.radius_m
-            c, s = np.cos(phi)[:, None], np.sin(phi)[:, None]
-            # start tangent t0, centre at p0 + R·n0 (R < 0: to port)
-            point = self.p0 + p.radius_m * (s * self.t0 + (1.0 - c) * self.n0)
-            return point, c * self.t0 + s * self.n0
-        # WaypointPath: arc-length parameter, linear beyond the last point
-        rows = np.arange(len(self.p0))
-        seg = np.minimum(
-            np.sum(a[:, None] >= self._cum[:, 1:-1], axis=1), self._seg_dir.shape[1] - 1
+        self.kind = np.zeros(n, dtype=np.int64)
+        self.speed = np.array([path.speed_m_s for path in self.paths], dtype=float)
+        self.shape = np.zeros((n, 2))  # sine: (amplitude, wavelength); circle: (radius, 0)
+        # waypoints: the polyline from p0 through the waypoints, padded to the longest one
+        segments = max(
+            [len(q.waypoints_ne) for q in self.paths if isinstance(q, WaypointPath)] or [1]
         )
-        direction = self._seg_dir[rows, seg]
-        point = self._pts[rows, seg] + (a - self._cum[rows, seg])[:, None] * direction
-        return point, direction
+        self.segments = np.ones(n, dtype=np.int64)
+        self.points = np.zeros((n, segments + 1, 2))
+        self.seg_dir = np.zeros((n, segments, 2))
+        self.cum = np.zeros((n, segments + 1))
+        for k, path in enumerate(self.paths):
+            if isinstance(path, SinePath):
+                self.kind[k] = _SINE
+                self.shape[k] = path.amplitude_m, path.wavelength_m
+            elif isinstance(path, CirclePath):
+                self.kind[k] = _CIRCLE
+                self.shape[k, 0] = path.radius_m
+            elif isinstance(path, WaypointPath):
+                self.kind[k] = _WAYPOINTS
+                w = len(path.waypoints_ne)
+                pts = np.concatenate((self.p0[k : k + 1], np.array(path.waypoints_ne, dtype=float)))
+                seg = np.diff(pts, axis=0)
+                length = np.hypot(seg[:, 0], seg[:, 1])
+                self.segments[k] = w
+                self.points[k, : w + 1] = pts
+                self.seg_dir[k, :w] = seg / length[:, None]
+                self.cum[k, 1 : w + 1] = np.cumsum(length)
+            else:
+                self.kind[k] = _LINE
+
+
+class LeaderKernel(NamedTuple):
+    """The constants of L leaders' autopilots, as the compiled step takes them."""
+
+    kind: FloatArray  # (L,) _LINE, _SINE, _CIRCLE or _WAYPOINTS
+    speed: FloatArray  # (L,) path speed U, m/s
+    shape: FloatArray  # (L, 2)
+    p0: FloatArray  # (L, 2)
+    t0: FloatArray  # (L, 2)
+    n0: FloatArray  # (L, 2)
+    segments: FloatArray  # (L,)
+    points: FloatArray  # (L, W + 1, 2)
+    seg_dir: FloatArray  # (L, W, 2)
+    cum: FloatArray  # (L, W + 1)
+    feedforward: FloatArray  # (L,) d11(U)·U, N
+    lookahead: float
+    surge_kp: float
+    surge_ki: float
+    heading_kp: float
+    heading_kd: float
+    heading_ki: float
+    tau_u_min: float
+    tau_u_max: float
+    tau_r_max: float
+
+
+@njit(cache=True)
+def _point_and_tangent(k: LeaderKernel, i: int, a: float) -> tuple[float, float, float, float]:
+    """c(a) and c'(a) of leader i's path."""
+    t0x, t0y, n0x, n0y = k.t0[i, 0], k.t0[i, 1], k.n0[i, 0], k.n0[i, 1]
+    kind = k.kind[i]
+    if kind == _SINE:  # offset A·sin(2π·a/λ) to starboard
+        w = 2.0 * math.pi / k.shape[i, 1]
+        off = k.shape[i, 0] * math.sin(w * a)
+        d_off = k.shape[i, 0] * w * math.cos(w * a)
+        return (
+            k.p0[i, 0] + a * t0x + off * n0x,
+            k.p0[i, 1] + a * t0y + off * n0y,
+            t0x + d_off * n0x,
+            t0y + d_off * n0y,
+        )
+    if kind == _CIRCLE:  # start tangent t0, centre at p0 + R·n0 (R < 0: to port)
+        radius = k.shape[i, 0]
+        phi = a / radius
+        c, s = math.cos(phi), math.sin(phi)
+        return (
+            k.p0[i, 0] + radius * (s * t0x + (1.0 - c) * n0x),
+            k.p0[i, 1] + radius * (s * t0y + (1.0 - c) * n0y),
+            c * t0x + s * n0x,
+            c * t0y + s * n0y,
+        )
+    if kind == _WAYPOINTS:  # arc-length parameter, linear beyond the last point
+        last = k.segments[i] - 1
+        seg = 0
+        for j in range(1, last + 1):
+            if a >= k.cum[i, j]:
+                seg += 1
+        seg = min(seg, last)
+        dx, dy = k.seg_dir[i, seg, 0], k.seg_dir[i, seg, 1]
+        along = a - k.cum[i, seg]
+        return k.points[i, seg, 0] + along * dx, k.points[i, seg, 1] + along * dy, dx, dy
+    return k.p0[i, 0] + a * t0x, k.p0[i, 1] + a * t0y, t0x, t0y  # line
+
+
+@njit(cache=True)
+def leader_kernel(
+    k: LeaderKernel,
+    path_param: FloatArray,
+    surge_integral: FloatArray,
+    heading_integral: FloatArray,
+    position_ne: FloatArray,
+    psi: FloatArray,
+    nu: FloatArray,
+    dt_s: float,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """One step of L leaders: (a, ∫(U − u), ∫ψ_e) at the next step, τ (L, 2), ψ_ref, e."""
+    n = path_param.shape[0]
+    a_n, si_n, hi_n = np.empty(n), np.empty(n), np.empty(n)
+    tau, heading_ref, cross = np.empty((n, 2)), np.empty(n), np.empty(n)
+    for i in range(n):
+        px, py, tx, ty = _point_and_tangent(k, i, path_param[i])
+        # one Gauss-Newton step towards the closest point of the path
+        a = path_param[i] + ((position_ne[i, 0] - px) * tx + (position_ne[i, 1] - py) * ty) / (
+            tx * tx + ty * ty
+        )
+        px, py, tx, ty = _point_and_tangent(k, i, a)
+        chi = math.atan2(ty, tx)
+        e = -math.sin(chi) * (position_ne[i, 0] - px) + math.cos(chi) * (position_ne[i, 1] - py)
+        ref = chi - math.atan(e / k.lookahead)
+        heading_err = wrap(ref - psi[i])
+        speed_err = k.speed[i] - nu[i, 0]
+        c0 = k.feedforward[i] + k.surge_kp * speed_err + k.surge_ki * surge_integral[i]
+        c1 = (
+            k.heading_kp * heading_err
+            - k.heading_kd * nu[i, 2]
+            + k.heading_ki * heading_integral[i]
+        )
+        t0 = min(max(c0, k.tau_u_min), k.tau_u_max)
+        t1 = min(max(c1, -k.tau_r_max), k.tau_r_max)
+        # conditional integration: no wind-up while saturated
+        a_n[i] = a
+        si_n[i] = surge_integral[i] + (dt_s * speed_err if t0 == c0 else 0.0)
+        hi_n[i] = heading_integral[i] + (dt_s * heading_err if t1 == c1 else 0.0)
+        tau[i, 0], tau[i, 1] = t0, t1
+        heading_ref[i], cross[i] = ref, e
+    return a_n, si_n, hi_n, tau, heading_ref, cross
 
 
 @dataclass(frozen=True)
@@ -111,6 +216,10 @@ class LeaderState:
     path_param: FloatArray  # (L,) a
     surge_integral: FloatArray  # (L,) ∫(U − u) dt, m
     heading_integral: FloatArray  # (L,) ∫ψ_e dt, rad·s
+
+    def as_tuple(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The arrays in field order, as `leader_kernel` takes them."""
+        return self.path_param, self.surge_integral, self.heading_integral
 
 
 @dataclass(frozen=True)
@@ -121,6 +230,9 @@ class LeaderOutput:
 
 
 class LeaderAutopilot:
+    """LOS path following, ψ_ref = χ(a) − atan(e/Δ), a PI surge law with the feed-forward
+    d11(U)·U and a PID heading law, of the L leaders of `geometry`."""
+
     def __init__(
         self,
         geometry: PathGeometry,
@@ -131,12 +243,39 @@ class LeaderAutopilot:
         self.geometry = geometry
         self.gains = gains
         self.limits = limits
-        speed = geometry.path.speed_m_s
-        d11 = damping(model, np.array([[speed, 0.0, 0.0]]))[0][0]
-        self._surge_feedforward_n = float(d11 * speed)  # drag at the path speed
+        speed = geometry.speed
+        nu = np.zeros((len(speed), 3))
+        nu[:, 0] = speed
+        d11 = damping(model, nu)[0]
+        self.kernel = LeaderKernel(
+            kind=geometry.kind,
+            speed=speed,
+            shape=geometry.shape,
+            p0=geometry.p0,
+            t0=geometry.t0,
+            n0=geometry.n0,
+            segments=geometry.segments,
+            points=geometry.points,
+            seg_dir=geometry.seg_dir,
+            cum=geometry.cum,
+            feedforward=d11 * speed,  # drag at the path speed
+            lookahead=gains.lookahead_m,
+            surge_kp=gains.surge_kp,
+            surge_ki=gains.surge_ki,
+            heading_kp=gains.heading_kp,
+            heading_kd=gains.heading_kd,
+            heading_ki=gains.heading_ki,
+            tau_u_min=limits.surge_force_min_n,
+            tau_u_max=limits.surge_force_max_n,
+            tau_r_max=limits.yaw_moment_max_nm,
+        )
 
-    def initial_state(self, count: int) -> LeaderState:
-        zeros = np.zeros(count)
+    @property
+    def count(self) -> int:
+        return len(self.geometry.paths)
+
+    def initial_state(self) -> LeaderState:
+        zeros = np.zeros(self.count)
         return LeaderState(zeros, zeros.copy(), zeros.copy())
 
     def step(
@@ -147,36 +286,14 @@ class LeaderAutopilot:
         nu: FloatArray,
         dt_s: float,
     ) -> tuple[LeaderState, LeaderOutput]:
-        g = self.gains
-        point, tangent = self.geometry.point_and_tangent(state.path_param)
-        gap = position_ne - point
-        # one Gauss-Newton step towards the closest point of the path
-        a = state.path_param + np.einsum("li,li->l", gap, tangent) / np.einsum(
-            "li,li->l", tangent, tangent
+        a, si, hi, tau, heading_ref, cross = leader_kernel(
+            self.kernel,
+            state.path_param,
+            state.surge_integral,
+            state.heading_integral,
+            np.ascontiguousarray(position_ne, dtype=float),
+            np.ascontiguousarray(psi, dtype=float),
+            np.ascontiguousarray(nu, dtype=float),
+            float(dt_s),
         )
-        point, tangent = self.geometry.point_and_tangent(a)
-        gap = position_ne - point
-        chi = np.arctan2(tangent[:, 1], tangent[:, 0])
-        cross = -np.sin(chi) * gap[:, 0] + np.cos(chi) * gap[:, 1]
-        heading_ref = chi - np.arctan(cross / g.lookahead_m)
-        heading_err = wrap_angle(heading_ref - psi)
-        speed_err = self.geometry.path.speed_m_s - nu[:, 0]
-        tau_command = np.stack(
-            (
-                self._surge_feedforward_n
-                + g.surge_kp * speed_err
-                + g.surge_ki * state.surge_integral,
-                g.heading_kp * heading_err
-                - g.heading_kd * nu[:, 2]
-                + g.heading_ki * state.heading_integral,
-            ),
-            axis=1,
-        )
-        tau = self.limits.clip(tau_command)
-        free = tau == tau_command  # conditional integration: no wind-up while saturated
-        new_state = LeaderState(
-            path_param=a,
-            surge_integral=state.surge_integral + dt_s * speed_err * free[:, 0],
-            heading_integral=state.heading_integral + dt_s * heading_err * free[:, 1],
-        )
-        return new_state, LeaderOutput(tau, heading_ref, cross)
+        return LeaderState(a, si, hi), LeaderOutput(tau, heading_ref, cross)

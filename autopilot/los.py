@@ -5,7 +5,10 @@ Pure maths, vectorised over followers. Positions are NED (north m, east m).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+from numba import njit
 
 FloatArray = np.ndarray
 
@@ -15,11 +18,23 @@ def wrap_angle(angle_rad: FloatArray | float) -> FloatArray:
     return (np.asarray(angle_rad) + np.pi) % (2.0 * np.pi) - np.pi
 
 
+@njit(cache=True)
+def wrap(angle_rad: float) -> float:
+    """Wrap one angle to [−π, π), for the compiled kernels."""
+    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@njit(cache=True)
 def los_measurement(follower_ne: FloatArray, leader_ne: FloatArray) -> FloatArray:
-    """s = [ρ, λ] of (10) from positions alone: (8) range, (9) angle; shape (F, 2)."""
-    dx = leader_ne[:, 0] - follower_ne[:, 0]
-    dy = leader_ne[:, 1] - follower_ne[:, 1]
-    return np.stack((np.hypot(dx, dy), np.arctan2(dy, dx)), axis=1)
+    """s = [ρ, λ] of (10) from positions alone: (8) range, (9) angle; shape (F, 2).
+
+    Compiled, so that the kernels call it too."""
+    s = np.empty((follower_ne.shape[0], 2))
+    for f in range(follower_ne.shape[0]):
+        dx = leader_ne[f, 0] - follower_ne[f, 0]
+        dy = leader_ne[f, 1] - follower_ne[f, 1]
+        s[f, 0], s[f, 1] = math.hypot(dx, dy), math.atan2(dy, dx)
+    return s
 
 
 def los_rate(follower: FloatArray, leader: FloatArray) -> FloatArray:

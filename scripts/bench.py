@@ -1,128 +1,398 @@
 #!/usr/bin/env python3
-"""Benchmarks of the in-process runner and the SITL stack (plain Python: nothing here is
-asserted in tests). Prints a table and writes bench.json.
+"""Benchmarks of the in-process runner, batch runs and the SITL stack (plain Python: nothing
+here is asserted in tests). Prints a table and writes bench.json.
 
-    python scripts/bench.py            # the full set
+    python scripts/bench.py            # the full set (about 3 minutes)
     python scripts/bench.py --quick    # a reduced set, under a minute
 
-Measures, side by side in one run: `paper-line` in-process (100 s at dt 0.01) wall time,
-its speed-up over a per-vessel loop of the same closed loop (checked to give the same
-states), in-process formations of 5, 50 and 500 vessels, a plain UDP round trip between
-two Python processes (the floor of a lockstep exchange),
-and the lockstep SITL real-time factor for formations of 5, 10 and 20 vessels, with the
-wall time from a state leaving the simulator to the vessel's controls arriving.
+Measures, side by side in one run, each configuration in a child process of its own (whose
+peak resident set it reports): `paper-line` in-process (100 s at dt 0.01) wall time; its
+speed-up over a plain per-vessel loop of the same closed loop (below, checked to give the
+same states); in-process formations of 5, 50 and 500 vessels; a batch of 1000 variants of
+`paper-compare`; a plain UDP round trip between two Python processes (the floor of a
+lockstep exchange); and the lockstep SITL real-time factor for formations of 5, 10 and 20
+vessels, with the wall time from a state leaving the simulator to the vessel's controls
+arriving.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import resource
 import socket
 import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-from autopilot.fleet import FleetControl
-from autopilot.gains import FormationGains, gains_by_name
-from vehicle_sim.dynamics import Dynamics
-from vehicle_sim.inprocess import run
-from vehicle_sim.scenario import Scenario, load_scenario, parse_scenario
+from autopilot.gains import FormationGains, LeaderGains, gains_by_name
+from autopilot.leader import LinePath
+from vehicle_sim.batch import Vary, make_variants, run_batch
+from vehicle_sim.inprocess import ClosedLoop, Records, RunSpec, run
+from vehicle_sim.model import DO_PAN, ActuatorLimits, Perturbations, VesselModel
+from vehicle_sim.scenario import ControllerKind, Scenario, VesselSpec, load_scenario
+
+DT = 0.01
+BASELINE_TOLERANCE = 1e-9  # max |state difference| (m, rad, m/s, rad/s) baseline vs kernels
+BATCH_VARY = (
+    "k_s=0.5:2",
+    "disturbance_scale=0:2",
+    "disturbance_phase_s=0:60",
+    "initial_north_m=-0.5:0.5",
+    "initial_east_m=-0.5:0.5",
+)
+
+
+def vee_formation(vessels: int) -> list[VesselSpec]:
+    """Leader 1 on a line at 0.3 m/s and a V of followers: follower k follows k − 2
+    (the first two follow the leader) at 2 m, ±45°: a tree of depth (vessels − 1) / 2."""
+    specs = [VesselSpec(1, 0.0, 0.0, 0.0, path=LinePath(0.3))]
+    for k in range(2, vessels + 1):
+        side = 1 if k % 2 == 0 else -1
+        depth = (k - 2) // 2 + 1
+        specs.append(
+            VesselSpec(
+                k, -1.5 * depth, -side * 1.5 * depth, 0.0,
+                leader=1 if k <= 3 else k - 2, range_m=2.0, bearing_rad=math.radians(side * 45.0),
+            )
+        )  # fmt: skip
+    return specs
+
+
+def vee_scenario(vessels: int) -> Scenario:
+    """The V in one process (ids beyond 255, the MAVLink limit of scenario files, are fine)."""
+    specs = tuple(vee_formation(vessels))
+    return Scenario(f"vee-{vessels}", "", DO_PAN, Perturbations(), ActuatorLimits(), specs)
 
 
 def vee_formation_toml(vessels: int) -> str:
-    """Leader 1 on a line at 0.3 m/s and a V of followers: follower k follows k − 2
-    (the first two follow the leader) at 2 m, ±45°: a tree of depth (vessels − 1) / 2."""
-    lines = [
-        f'name = "vee-{vessels}"',
-        "[[vessels]]",
-        "id = 1",
-        "north_m = 0.0",
-        "east_m = 0.0",
-        'path = { kind = "line", speed_m_s = 0.3 }',
-    ]
-    for k in range(2, vessels + 1):
-        side = 1 if k % 2 == 0 else -1
-        leader = 1 if k <= 3 else k - 2
-        depth = (k - 2) // 2 + 1
+    lines = [f'name = "vee-{vessels}"']
+    for v in vee_formation(vessels):
         lines += [
             "[[vessels]]",
-            f"id = {k}",
-            f"north_m = {-1.5 * depth:.1f}",
-            f"east_m = {-side * 1.5 * depth:.1f}",
-            f"leader = {leader}",
-            "range_m = 2.0",
-            f"bearing_deg = {side * 45.0:.1f}",
+            f"id = {v.id}",
+            f"north_m = {v.north_m:.1f}",
+            f"east_m = {v.east_m:.1f}",
         ]
+        if v.leader is None:
+            lines.append('path = { kind = "line", speed_m_s = 0.3 }')
+        else:
+            bearing = math.degrees(v.bearing_rad)
+            lines += [f"leader = {v.leader}", "range_m = 2.0", f"bearing_deg = {bearing:.1f}"]
     return "\n".join(lines) + "\n"
 
 
-def bench_in_process(duration_s: float) -> dict[str, float]:
-    scenario = load_scenario("paper-line")
-    gains = gains_by_name("default")
-    run(scenario, gains, 1.0, 0.01)  # compile the kernels outside the timing
-    start = time.perf_counter()
-    run(scenario, gains, duration_s, 0.01)
-    wall = time.perf_counter() - start
-    return {"paper_line_wall_s": wall, "paper_line_duration_s": duration_s}
+# --- the baseline: the same closed loop as a straightforward per-vessel loop -----------------
+#
+# Plain Python and numpy, one vessel at a time, one step at a time: the NN-DSC law (19)-(42)
+# with the shipped choices (README), the leader's line following, and RK4 of (1)-(2) with
+# g(ν) and τ_w. What paper-line needs, nothing more (NN-DSC followers, line leaders).
 
 
-def per_vessel_loop_run(scenario: Scenario, gains: FormationGains, duration_s: float, dt_s: float):
-    """The baseline: the same closed loop written as a loop over vessels, one controller
-    and one integrator call per vessel per step (same kernels, so same trajectories)."""
-    controls = [FleetControl(scenario, (v,), gains) for v in scenario.vessels]
-    dynamics = Dynamics(scenario.model, scenario.perturbations)
-    leader_row = [
-        scenario.index[v.leader] if v.leader is not None else -1 for v in scenario.vessels
-    ]
-    x = scenario.initial_states()
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+class LoopFollower:
+    """One NN-DSC follower, (19)-(42) with the shipped choices, in plain Python and numpy."""
+
+    def __init__(
+        self, spec: VesselSpec, g: FormationGains, limits: ActuatorLimits, psi: float, s: np.ndarray
+    ) -> None:
+        self.g, self.limits = g, limits
+        self.s_c = np.array([spec.range_m, spec.bearing_rad])
+        self.s_d = s.copy()  # s_d(0) = s(0)
+        self.varrho = np.zeros(2)
+        rng = np.random.default_rng([g.seed, spec.id])
+        self.v_hat = g.v_init_std * rng.standard_normal((8, g.hidden_neurons))
+        self.w_hat = np.zeros((g.hidden_neurons, 2))
+        _, _, psi_bar, u_bar = self._virtual(s, psi_ref=psi)
+        self.psi_d, self.u_d = psi_bar, u_bar  # filters at the first virtual controls
+        self.r_d = -g.k_r * _wrap(psi - psi_bar)
+
+    def _virtual(
+        self, s: np.ndarray, psi_ref: float
+    ) -> tuple[np.ndarray, np.ndarray, float, float]:
+        """(15), (19)-(22): ṡ_d, the derivative of ϱ̂, ψ̄ and ū."""
+        g = self.g
+        rho, lam = s
+        se = np.array([rho - self.s_d[0], _wrap(lam - self.s_d[1])])
+        sd_dot = g.command_filter_c * np.array(
+            [self.s_c[0] - self.s_d[0], _wrap(self.s_c[1] - self.s_d[1])]
+        )
+        seb = np.array([-se[0], -se[1] / rho])  # Bᵀs_e, B = diag(−1, −1/ρ)
+        y = np.tanh(seb / np.array(g.delta))
+        ks = np.array(g.k_s)
+        w = np.array([-1.0, -rho]) * (sd_dot - ks * se) - y * self.varrho  # (19)
+        vr_dot = g.gamma_varrho * (y * seb - g.k_varrho * self.varrho)  # (20)
+        offset = _wrap(lam + math.atan2(w[1], w[0]) - psi_ref)  # (21)
+        if g.reverse_surge and abs(offset) > 0.5 * math.pi:
+            offset -= math.copysign(math.pi, offset)
+        if math.hypot(w[0], w[1]) < g.omega_deadband_m_s:
+            offset = 0.0
+        psi_bar = psi_ref + offset
+        u_bar = math.cos(psi_bar - lam) * w[0] + math.sin(psi_bar - lam) * w[1]  # (22)
+        return sd_dot, vr_dot, psi_bar, u_bar
+
+    def step(self, psi: float, nu: np.ndarray, s: np.ndarray, dt: float) -> np.ndarray:
+        g, lim = self.g, self.limits
+        sd_dot, vr_dot, psi_bar, u_bar = self._virtual(s, self.psi_d)
+        psi_d_dot = (psi_bar - self.psi_d) / g.gamma1_s  # (23)
+        u_d_dot = (u_bar - self.u_d) / g.gamma2_s
+        r_bar = psi_d_dot - g.k_r * _wrap(psi - self.psi_d)  # (24), (29)
+        r_d_dot = (r_bar - self.r_d) / g.gamma3_s  # (30)
+        nu_e = np.array([nu[0] - self.u_d, nu[2] - self.r_d])
+        xi = np.array([nu[0], nu[1], nu[2], nu_e[0], nu_e[1], u_d_dot, r_d_dot, 1.0])
+        z = self.v_hat.T @ xi  # (39)
+        sig = 1.0 / (1.0 + np.exp(-z))
+        sigp = sig * (1.0 - sig)
+        nn = self.w_hat.T @ sig
+        h = g.k_h * (
+            xi @ xi * np.sum((sigp[:, None] * self.w_hat) ** 2) + np.sum((sigp * z) ** 2) + 1
+        )
+        command = -nn - np.array(g.k_nu) * nu_e - h * nu_e  # (41)
+        tau = np.array(
+            [
+                min(max(command[0], lim.surge_force_min_n), lim.surge_force_max_n),
+                min(max(command[1], -lim.yaw_moment_max_nm), lim.yaw_moment_max_nm),
+            ]
+        )
+        hedge = (command - tau) / np.array(g.pch_inertia)
+        # (42)
+        w_dot = g.gamma_w * (np.outer(sig - sigp * z, nu_e) - g.k_w * self.w_hat)
+        v_dot = g.gamma_v * (np.outer(xi, sigp * (self.w_hat @ nu_e)) - g.k_v * self.v_hat)
+        self.w_hat = self.w_hat + dt * w_dot
+        self.v_hat = self.v_hat + dt * v_dot
+        self.s_d = self.s_d + dt * sd_dot
+        self.varrho = self.varrho + dt * vr_dot
+        self.psi_d += dt * psi_d_dot
+        self.u_d += dt * (u_d_dot - hedge[0])
+        self.r_d += dt * (r_d_dot - hedge[1])
+        return tau
+
+
+class LoopLeader:
+    """One leader on a line: LOS path following, PI surge with feed-forward, PID heading."""
+
+    def __init__(
+        self, spec: VesselSpec, g: LeaderGains, limits: ActuatorLimits, model: VesselModel
+    ) -> None:
+        assert isinstance(spec.path, LinePath)
+        self.g, self.limits, self.speed = g, limits, spec.path.speed_m_s
+        self.p0 = np.array([spec.north_m, spec.east_m])
+        self.t0 = np.array([math.cos(spec.yaw_rad), math.sin(spec.yaw_rad)])
+        u = self.speed
+        self.ff = (model.d11_0 + model.d11_abs_u * u + model.d11_uu * u * u) * u
+        self.a = self.si = self.hi = 0.0
+
+    def step(self, x: np.ndarray, dt: float) -> np.ndarray:
+        g, lim = self.g, self.limits
+        pos = x[:2]
+        a = self.a + (pos - (self.p0 + self.a * self.t0)) @ self.t0 / (self.t0 @ self.t0)
+        gap = pos - (self.p0 + a * self.t0)
+        chi = math.atan2(self.t0[1], self.t0[0])
+        cross = -math.sin(chi) * gap[0] + math.cos(chi) * gap[1]
+        heading_err = _wrap(chi - math.atan(cross / g.lookahead_m) - x[2])
+        speed_err = self.speed - x[3]
+        c0 = self.ff + g.surge_kp * speed_err + g.surge_ki * self.si
+        c1 = g.heading_kp * heading_err - g.heading_kd * x[5] + g.heading_ki * self.hi
+        t0 = min(max(c0, lim.surge_force_min_n), lim.surge_force_max_n)
+        t1 = min(max(c1, -lim.yaw_moment_max_nm), lim.yaw_moment_max_nm)
+        self.a = a
+        self.si += dt * speed_err if t0 == c0 else 0.0
+        self.hi += dt * heading_err if t1 == c1 else 0.0
+        return np.array([t0, t1])
+
+
+def vessel_derivative(
+    m: VesselModel, m_inv: np.ndarray, t: float, x: np.ndarray, tau: np.ndarray
+) -> np.ndarray:
+    """(1)-(2) of one vessel, with g(ν) and τ_w(t) of Section V."""
+    psi, u, v, r = x[2], x[3], x[4], x[5]
+    au, av, ar = abs(u), abs(v), abs(r)
+    d11 = m.d11_0 + m.d11_abs_u * au + m.d11_uu * u * u
+    d22 = m.d22_0 + m.d22_abs_v * av + m.d22_abs_r * ar
+    d23 = m.d23_0 + m.d23_abs_v * av + m.d23_abs_r * ar
+    d32 = m.d32_0 + m.d32_abs_v * av + m.d32_abs_r * ar
+    d33 = m.d33_0 + m.d33_abs_v * av + m.d33_abs_r * ar
+    c13 = -m.m22 * v - m.m23 * r
+    c23 = m.m11 * u
+    hull = np.array(
+        [c13 * r + d11 * u, c23 * r + d22 * v + d23 * r, -c13 * u - c23 * v + d32 * v + d33 * r]
+    )
+    g = np.array(
+        [(0.0122 * u + 0.0142 * v) * v, 0.09 * v * v * r, (0.0257 * u + 0.0193 * r * v) * r]
+    )
+    w = np.array(
+        [
+            -3.0 * math.cos(0.5 * t) * math.cos(t)
+            + 0.3 * math.sin(0.3 * t) * math.cos(0.8 * t)
+            - 3.0,
+            0.1 * math.cos(0.1 * t),
+            0.6 * math.sin(t) * math.cos(0.2 * t),
+        ]
+    )
+    force = np.array([tau[0], 0.0, tau[1]]) + w - hull - g
+    c, s = math.cos(psi), math.sin(psi)
+    return np.concatenate(([u * c - v * s, u * s + v * c, r], m_inv @ force))
+
+
+def per_vessel_loop_run(
+    scenario: Scenario, gains: FormationGains, duration_s: float, dt_s: float
+) -> np.ndarray:
+    """The states (K, N, 6) of the closed loop stepped vessel by vessel, with the timing of
+    FleetControl (own state at step k, the leader's position at step k − 1)."""
+    m = scenario.model
+    m_inv = np.linalg.inv(np.array([[m.m11, 0, 0], [0, m.m22, m.m23], [0, m.m32, m.m33]]))
+    assert scenario.perturbations.unmodelled and scenario.perturbations.disturbance
+    x = [row.copy() for row in scenario.initial_states()]
     previous = x
+    leaders = {
+        i: LoopLeader(v, LeaderGains(), scenario.limits, m)
+        for i, v in enumerate(scenario.vessels)
+        if not v.is_follower
+    }
+    followers: dict[int, LoopFollower] = {}  # each starts from its first measurement
     states = []
     for k in range(round(duration_s / dt_s) + 1):
-        states.append(x)
-        nxt = np.empty_like(x)
-        for i, control in enumerate(controls):
-            leader_ne = previous[[leader_row[i]], :2] if leader_row[i] >= 0 else np.zeros((0, 2))
-            tau = control.step(x[i : i + 1], leader_ne, dt_s).tau
-            nxt[i] = dynamics.rk4_step(k * dt_s, x[i : i + 1], tau, dt_s)[0]
+        t = k * dt_s
+        states.append(np.array(x))
+        nxt = []
+        for i, v in enumerate(scenario.vessels):
+            own = x[i]
+            if v.leader is None:
+                tau = leaders[i].step(own, dt_s)
+            else:
+                assert v.controller is ControllerKind.NN_DSC
+                lead = previous[scenario.index[v.leader]]
+                dx, dy = lead[0] - own[0], lead[1] - own[1]
+                s = np.array([math.hypot(dx, dy), math.atan2(dy, dx)])  # (8)-(10)
+                if i not in followers:
+                    followers[i] = LoopFollower(v, gains, scenario.limits, own[2], s)
+                tau = followers[i].step(own[2], own[3:], s, dt_s)
+            k1 = vessel_derivative(m, m_inv, t, own, tau)
+            k2 = vessel_derivative(m, m_inv, t + 0.5 * dt_s, own + 0.5 * dt_s * k1, tau)
+            k3 = vessel_derivative(m, m_inv, t + 0.5 * dt_s, own + 0.5 * dt_s * k2, tau)
+            k4 = vessel_derivative(m, m_inv, t + dt_s, own + dt_s * k3, tau)
+            nxt.append(own + (dt_s / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4))
         previous, x = x, nxt
     return np.array(states)
 
 
-def bench_baseline(duration_s: float) -> dict[str, float]:
-    scenario = load_scenario("paper-line")
-    gains = gains_by_name("default")
+# --- the configurations, each run in a child process -----------------------------------------
+
+
+def _timed(fn: Callable[[], object], repeat: int = 1) -> float:
+    """Best wall time of `repeat` calls (the machine is shared: the best is the least disturbed)."""
+    best = math.inf
+    for _ in range(repeat):
+        start = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def bench_paper_line(quick: bool) -> dict[str, float]:
+    scenario, gains = load_scenario("paper-line"), gains_by_name("default")
+    run(scenario, gains, 1.0, DT)  # load (or compile) the kernels outside the timing
+    wall = _timed(lambda: run(scenario, gains, 100.0, DT), repeat=3)
+    return {"paper_line_wall_s": wall, "paper_line_rtf": 100.0 / wall}
+
+
+def bench_baseline(quick: bool) -> dict[str, float]:
+    scenario, gains = load_scenario("paper-line"), gains_by_name("default")
+    duration = 5.0 if quick else 100.0
+    run(scenario, gains, 1.0, DT)
+    vectorised = _timed(lambda: run(scenario, gains, duration, DT), repeat=3)
     start = time.perf_counter()
-    record = run(scenario, gains, duration_s, 0.01)
-    vectorised = time.perf_counter() - start
-    start = time.perf_counter()
-    states = per_vessel_loop_run(scenario, gains, duration_s, 0.01)
+    states = per_vessel_loop_run(scenario, gains, duration, DT)
     looped = time.perf_counter() - start
-    diff = float(np.max(np.abs(states - record.states)))
+    diff = float(np.max(np.abs(states - run(scenario, gains, duration, DT).states)))
+    if not diff <= BASELINE_TOLERANCE:
+        raise SystemExit(f"the baseline's states differ from the kernels' by {diff:g}")
     return {
         "baseline_speedup": looped / vectorised,
         "baseline_wall_s": looped,
+        "baseline_vectorised_wall_s": vectorised,
+        "baseline_duration_s": duration,
         "baseline_max_state_difference": diff,
+        "baseline_us_per_vessel_step": 1e6 * looped / ((round(duration / DT) + 1) * 5),
     }
 
 
-def bench_fleet(vessels: int, duration_s: float) -> dict[str, float]:
+def bench_fleet(vessels: int, quick: bool) -> dict[str, float]:
     """In-process run of a V of `vessels` vessels: wall s, real-time factor, µs per vessel-step."""
-    scenario = parse_scenario(vee_formation_toml(vessels), source=f"vee-{vessels}")
-    gains = gains_by_name("default")
-    run(scenario, gains, 0.1, 0.01)
-    start = time.perf_counter()
-    run(scenario, gains, duration_s, 0.01)
-    wall = time.perf_counter() - start
-    steps = round(duration_s / 0.01) + 1
+    scenario, gains = vee_scenario(vessels), gains_by_name("default")
+    duration = 10.0 if quick else 100.0
+    run(scenario, gains, 0.1, DT)
+    wall = _timed(lambda: run(scenario, gains, duration, DT), repeat=2 if vessels <= 50 else 1)
+    steps = round(duration / DT) + 1
+
+    def unrecorded() -> None:
+        """The same closed loop in chunks of 100 steps, nothing kept (as a batch runs)."""
+        loop = ClosedLoop([RunSpec(scenario, gains)], DT)
+        rec = Records.empty(100, vessels, vessels - 1, with_followers=False)
+        while loop.k < steps:
+            loop.advance(min(100, steps - loop.k), rec, 0)
+
+    kernels = _timed(unrecorded)
     return {
         "wall_s": wall,
-        "rtf": duration_s / wall,
+        "duration_s": duration,
+        "rtf": duration / wall,
         "us_per_vessel_step": 1e6 * wall / (steps * vessels),
+        "us_per_vessel_step_unrecorded": 1e6 * kernels / (steps * vessels),
     }
+
+
+def bench_batch(quick: bool) -> dict[str, float]:
+    """1000 variants of paper-compare (gains, τ_w amplitude and phase, start poses)."""
+    scenario, gains = load_scenario("paper-compare"), gains_by_name("default")
+    duration = 5.0 if quick else 100.0
+    varies = [Vary.parse(text) for text in BATCH_VARY]
+    run_batch(make_variants(scenario, gains, 4, varies, seed=0), 0.1, DT)  # load the kernels
+    start = time.perf_counter()
+    result = run_batch(make_variants(scenario, gains, 1000, varies, seed=0), duration, DT)
+    wall = time.perf_counter() - start
+    err = result.metrics.steady_pos_err_rms_m
+    return {
+        "batch_1000_wall_s": wall,
+        "batch_duration_s": duration,
+        "batch_us_per_vessel_step": 1e6 * wall / ((round(duration / DT) + 1) * 3000),
+        "batch_median_error_m": float(np.median(err[np.isfinite(err)])),
+    }
+
+
+CHILDREN: dict[str, Callable[[bool], dict[str, float]]] = {
+    "paper_line": bench_paper_line,
+    "baseline": bench_baseline,
+    "fleet_5": lambda quick: bench_fleet(5, quick),
+    "fleet_50": lambda quick: bench_fleet(50, quick),
+    "fleet_500": lambda quick: bench_fleet(500, quick),
+    "batch_1000": bench_batch,
+}
+
+
+def child_main(name: str, quick: bool) -> int:
+    result = CHILDREN[name](quick)
+    result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    print(json.dumps(result))
+    return 0
+
+
+def in_child(name: str, quick: bool) -> dict[str, float]:
+    cmd = [sys.executable, __file__, "--child", name, *(["--quick"] if quick else [])]
+    proc = subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=900)
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+# --- the UDP floor and the SITL stack --------------------------------------------------------
 
 
 def bench_udp_floor(round_trips: int) -> float:
@@ -161,7 +431,35 @@ while True:
 """
 
 
+def _descendants(root: int) -> list[int]:
+    parent: dict[int, int] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        parent[int(stat.parent.name)] = int(fields[1])
+    out, frontier = [], [root]
+    while frontier:
+        pid = frontier.pop()
+        out.append(pid)
+        frontier += [p for p, pp in parent.items() if pp == pid]
+    return out
+
+
+def _peak_rss_kb(pid: int) -> int | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return None
+
+
 def bench_sitl(vessels: int, duration_s: float, port_base: int) -> dict[str, float]:
+    """The launcher's lockstep run; peak RSS: the sum of every process's VmHWM, sampled
+    every 0.2 s (a process's last sample before it exits)."""
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / f"vee-{vessels}.toml"
         path.write_text(vee_formation_toml(vessels), encoding="utf-8")
@@ -182,36 +480,61 @@ def bench_sitl(vessels: int, duration_s: float, port_base: int) -> dict[str, flo
             "--zenoh-port-base",
             str(port_base + 100),
         ]
-        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, timeout=900)
-        return json.loads((out / "sim_status.json").read_text(encoding="utf-8"))
+        peak: dict[int, int] = {}
+        with subprocess.Popen(cmd, stdout=subprocess.DEVNULL) as proc:
+            deadline = time.monotonic() + 900
+            while proc.poll() is None and time.monotonic() < deadline:
+                for pid in _descendants(proc.pid):
+                    kb = _peak_rss_kb(pid)
+                    if kb is not None:
+                        peak[pid] = max(peak.get(pid, 0), kb)
+                time.sleep(0.2)
+            if proc.poll() is None:
+                proc.kill()
+            if proc.wait() != 0:
+                raise SystemExit(f"the SITL run of {vessels} vessels failed")
+        status = json.loads((out / "sim_status.json").read_text(encoding="utf-8"))
+        return {**status, "peak_rss_mb": sum(peak.values()) / 1024.0}
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="reduced set, under a minute")
     p.add_argument("--out", type=Path, default=Path("bench.json"))
+    p.add_argument("--child", choices=sorted(CHILDREN), help=argparse.SUPPRESS)
     args = p.parse_args()
-    results: dict[str, object] = {"quick": args.quick}
-    print("in-process paper-line ...", file=sys.stderr)
-    results.update(bench_in_process(20.0 if args.quick else 100.0))
-    print("per-vessel loop baseline ...", file=sys.stderr)
-    results.update(bench_baseline(10.0 if args.quick else 30.0))
-    fleets = {5: 20.0, 50: 10.0} if args.quick else {5: 100.0, 50: 100.0, 500: 100.0}
-    in_rtf, per_step = {}, {}
-    for n, duration in fleets.items():
-        print(f"in-process, {n} vessels, {duration:g} s ...", file=sys.stderr)
-        r = bench_fleet(n, duration)
+    if args.child:
+        return child_main(args.child, args.quick)
+    with open("/proc/loadavg", encoding="utf-8") as fh:
+        load_before = float(fh.read().split()[0])
+    results: dict[str, object] = {"quick": args.quick, "load_average_1min_before": load_before}
+    rss: dict[str, float] = {}
+    for name in ("paper_line", "baseline", "batch_1000"):
+        print(f"{name} ...", file=sys.stderr)
+        r = in_child(name, args.quick)
+        rss[name] = r.pop("peak_rss_mb")
+        results.update(r)
+    in_rtf, per_step, unrecorded, fleet_wall = {}, {}, {}, {}
+    for n in (5, 50, 500):
+        print(f"in-process, {n} vessels ...", file=sys.stderr)
+        r = in_child(f"fleet_{n}", args.quick)
+        rss[f"fleet_{n}"] = r["peak_rss_mb"]
         in_rtf[str(n)], per_step[str(n)] = r["rtf"], r["us_per_vessel_step"]
+        unrecorded[str(n)] = r["us_per_vessel_step_unrecorded"]
+        fleet_wall[str(n)] = {"wall_s": r["wall_s"], "duration_s": r["duration_s"]}
     results["in_process_rtf"] = in_rtf
     results["us_per_vessel_step"] = per_step
+    results["us_per_vessel_step_unrecorded"] = unrecorded
+    results["in_process_wall"] = fleet_wall
     results["udp_floor_us_p50"] = bench_udp_floor(500 if args.quick else 2000)
     # simulated seconds per fleet size (bigger fleets run slower: keep the wall time bounded)
-    plan = {5: 5.0} if args.quick else {5: 30.0, 10: 15.0, 20: 10.0}
+    plan = {5: 2.0, 10: 1.0, 20: 1.0} if args.quick else {5: 30.0, 10: 15.0, 20: 10.0}
     rtf: dict[str, float] = {}
     latency: dict[str, dict[str, float]] = {}
     for k, (n, duration) in enumerate(plan.items()):
         print(f"SITL lockstep, {n} vessels, {duration:g} s ...", file=sys.stderr)
         status = bench_sitl(n, duration, 24560 + 200 * k)
+        rss[f"sitl_{n}"] = status["peak_rss_mb"]
         rtf[str(n)] = float(status["real_time_factor"])
         latency[str(n)] = {
             "p50": status["step_latency_us_p50"],
@@ -219,31 +542,68 @@ def main() -> int:
         }
     results["sitl_rtf"] = rtf
     results["sitl_duration_s"] = {str(n): d for n, d in plan.items()}
+    results["step_latency_us_p50"] = float(latency["5"]["p50"])
+    results["step_latency_us_p99"] = float(latency["5"]["p99"])
     results["step_latency_us"] = latency
+    results["peak_rss_mb"] = rss
     args.out.write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
-    print(f"{'measure':40s} value")
-    print(
-        f"{'paper-line in-process wall (s)':40s} {results['paper_line_wall_s']:.2f}"
-        f"  (for {results['paper_line_duration_s']:g} s simulated)"
-    )
-    print(
-        f"{'per-vessel loop baseline speed-up':40s} {results['baseline_speedup']:.1f}x"
-        f"  (max state difference {results['baseline_max_state_difference']:.1e})"
-    )
-    for n in in_rtf:
-        print(
-            f"{'in-process, ' + n + ' vessels':40s} {in_rtf[n]:.1f}x real time,"
-            f" {per_step[n]:.2f} µs per vessel-step"
-        )
-    print(f"{'plain UDP round trip, p50 (µs)':40s} {results['udp_floor_us_p50']:.0f}")
-    for n, value in rtf.items():
-        lat = latency[n]
-        print(
-            f"{'SITL lockstep real-time factor, ' + n + ' vessels':40s} {value:.1f}x"
-            f"  (state-to-controls latency p50 {lat['p50']:.0f} µs, p99 {lat['p99']:.0f} µs)"
-        )
+    print_table(results)
     print(f"written {args.out}")
     return 0
+
+
+def print_table(r: dict) -> None:
+    rows = [
+        ("paper-line in-process, 100 s (wall s)", f"{r['paper_line_wall_s']:.3f}", "< 1"),
+        (
+            f"speed-up over the per-vessel loop ({r['baseline_duration_s']:g} s)",
+            f"{r['baseline_speedup']:.0f}x (loop {r['baseline_wall_s']:.2f} s,"
+            f" max state difference {r['baseline_max_state_difference']:.1e})",
+            ">= 20x",
+        ),
+    ]
+    for n, rtf in r["in_process_rtf"].items():
+        rows.append(
+            (
+                f"in-process, {n} vessels ({r['in_process_wall'][n]['duration_s']:g} s)",
+                f"{rtf:.1f}x real time, {r['us_per_vessel_step'][n]:.2f} µs per vessel-step",
+                ">= 1x at 500",
+            )
+        )
+    flat = r["us_per_vessel_step"]["500"] / r["us_per_vessel_step"]["50"]
+    rows.append(("µs per vessel-step, 500 / 50 vessels", f"{flat:.2f}", "within 2x"))
+    bare = r["us_per_vessel_step_unrecorded"]
+    rows.append(
+        (
+            "µs per vessel-step, nothing recorded",
+            ", ".join(f"{n} vessels {us:.2f}" for n, us in bare.items()),
+            "",
+        )
+    )
+    rows.append(
+        (
+            f"batch of 1000 paper-compare ({r['batch_duration_s']:g} s)",
+            f"{r['batch_1000_wall_s']:.1f} s wall, {r['batch_us_per_vessel_step']:.2f} µs per"
+            " vessel-step",
+            "< 60 s (100 s)",
+        )
+    )
+    rows.append(("plain UDP round trip, p50 (µs)", f"{r['udp_floor_us_p50']:.0f}", ""))
+    for n, value in r["sitl_rtf"].items():
+        lat = r["step_latency_us"][n]
+        rows.append(
+            (
+                f"SITL lockstep, {n} vessels ({r['sitl_duration_s'][n]:g} s)",
+                f"{value:.1f}x real time, latency p50 {lat['p50']:.0f} µs, p99 {lat['p99']:.0f} µs",
+                {"5": ">= 20x", "20": ">= 5x"}.get(n, ""),
+            )
+        )
+    for name, mb in r["peak_rss_mb"].items():
+        rows.append((f"peak RSS, {name} (MB)", f"{mb:.0f}", ""))
+    width = max(len(a) for a, _, _ in rows)
+    print(f"{'measure':{width}s}  value  [target]")
+    for a, b, c in rows:
+        print(f"{a:{width}s}  {b}" + (f"  [{c}]" if c else ""))
 
 
 if __name__ == "__main__":

@@ -4,7 +4,9 @@ The state of N vessels is an array of shape (N, 6): [x, y, ψ, u, v, r] per row
 (north m, east m, yaw rad, surge m/s, sway m/s, yaw rate rad/s). The control
 τ̄ = [τ_u, τ_r] (N, 2) is held constant over a step (zero-order hold, as a
 sampled autopilot applies it). The integrator is compiled (numba): one call
-per step for the whole fleet. Pure maths: no I/O.
+per step for the whole fleet. Row i feels τ_w scaled by w_scale[i] and shifted in time
+by w_phase_s[i] (DisturbanceVariant; 1 and 0 unless a batch varies them), so the rows
+may be the vessels of several independent runs. Pure maths: no I/O.
 """
 
 from __future__ import annotations
@@ -36,11 +38,16 @@ def _derivative(
     tau: FloatArray,
     unmodelled: bool,
     disturbance: bool,
+    w_scale: FloatArray,
+    w_phase_s: FloatArray,
     out: FloatArray,
 ) -> None:
     """ẋ = [J(ψ)ν, M⁻¹(τ + τ_w − C(ν)ν − D(ν)ν − g(ν))], eqs. (1)-(2), into out (N, 6)."""
-    w = disturbance_force(t_s) if disturbance else (0.0, 0.0, 0.0)
+    w = (0.0, 0.0, 0.0)
     for i in range(state.shape[0]):
+        if disturbance and (i == 0 or w_phase_s[i] != w_phase_s[i - 1]):
+            w = disturbance_force(t_s + w_phase_s[i])  # once per run: its rows share the phase
+        a = w_scale[i]
         psi, u, v, r = state[i, 2], state[i, 3], state[i, 4], state[i, 5]
         c, s = math.cos(psi), math.sin(psi)
         out[i, 0] = u * c - v * s  # (3)
@@ -48,15 +55,15 @@ def _derivative(
         out[i, 2] = r  # (5)
         h = hull_force(p, u, v, r)
         g = unmodelled_force(u, v, r) if unmodelled else (0.0, 0.0, 0.0)
-        f0 = tau[i, 0] + w[0] - h[0] - g[0]
-        f1 = w[1] - h[1] - g[1]
-        f2 = tau[i, 1] + w[2] - h[2] - g[2]
+        f0 = tau[i, 0] + a * w[0] - h[0] - g[0]
+        f1 = a * w[1] - h[1] - g[1]
+        f2 = tau[i, 1] + a * w[2] - h[2] - g[2]
         for k in range(3):
             out[i, 3 + k] = inertia_inv[k, 0] * f0 + inertia_inv[k, 1] * f1 + inertia_inv[k, 2] * f2
 
 
 @njit(cache=True)
-def _rk4(
+def rk4_kernel(
     p: ModelParams,
     inertia_inv: FloatArray,
     t_s: float,
@@ -65,6 +72,8 @@ def _rk4(
     dt_s: float,
     unmodelled: bool,
     disturbance: bool,
+    w_scale: FloatArray,
+    w_phase_s: FloatArray,
 ) -> FloatArray:
     """One classical fourth-order Runge-Kutta step of length dt_s."""
     k1 = np.empty_like(state)
@@ -72,11 +81,33 @@ def _rk4(
     k3 = np.empty_like(state)
     k4 = np.empty_like(state)
     half = 0.5 * dt_s
-    _derivative(p, inertia_inv, t_s, state, tau, unmodelled, disturbance, k1)
-    _derivative(p, inertia_inv, t_s + half, state + half * k1, tau, unmodelled, disturbance, k2)
-    _derivative(p, inertia_inv, t_s + half, state + half * k2, tau, unmodelled, disturbance, k3)
-    _derivative(p, inertia_inv, t_s + dt_s, state + dt_s * k3, tau, unmodelled, disturbance, k4)
+    pert = (unmodelled, disturbance, w_scale, w_phase_s)
+    _derivative(p, inertia_inv, t_s, state, tau, *pert, k1)
+    _derivative(p, inertia_inv, t_s + half, state + half * k1, tau, *pert, k2)
+    _derivative(p, inertia_inv, t_s + half, state + half * k2, tau, *pert, k3)
+    _derivative(p, inertia_inv, t_s + dt_s, state + dt_s * k3, tau, *pert, k4)
     return state + (dt_s / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+@njit(cache=True)
+def _unforced_history(
+    p: ModelParams,
+    t_s: FloatArray,
+    nu: FloatArray,
+    unmodelled: bool,
+    disturbance: bool,
+    w_scale: FloatArray,
+    w_phase_s: FloatArray,
+) -> FloatArray:
+    k, n = nu.shape[0], nu.shape[1]
+    out = np.empty((k, n, 3))
+    state, tau, d = np.zeros((n, STATE_DIM)), np.zeros((n, 2)), np.empty((n, STATE_DIM))
+    eye = np.eye(3)
+    for i in range(k):
+        state[:, 3:] = nu[i]
+        _derivative(p, eye, t_s[i], state, tau, unmodelled, disturbance, w_scale, w_phase_s, d)
+        out[i] = d[:, 3:]
+    return out
 
 
 def generalised_force(
@@ -99,50 +130,90 @@ def generalised_force(
         np.ascontiguousarray(tau, dtype=float),
         perturbations.unmodelled,
         perturbations.disturbance,
+        np.ones(n),
+        np.zeros(n),
         out,
     )
     return out[:, 3:]
 
 
 class Dynamics:
-    """ẋ = f(t, x, τ) of N vessels of one model, with M⁻¹ precomputed."""
+    """ẋ = f(t, x, τ) of N vessels of one model, with M⁻¹ precomputed.
 
-    def __init__(self, model: VesselModel, perturbations: Perturbations) -> None:
+    `w_scale`, `w_phase_s` (N,), if given, are each row's amplitude and phase of τ_w
+    (DisturbanceVariant); by default every row feels the paper's τ_w(t)."""
+
+    def __init__(
+        self,
+        model: VesselModel,
+        perturbations: Perturbations,
+        w_scale: FloatArray | None = None,
+        w_phase_s: FloatArray | None = None,
+    ) -> None:
         self.model = model
         self.perturbations = perturbations
         inertia = np.array(
             [[model.m11, 0.0, 0.0], [0.0, model.m22, model.m23], [0.0, model.m32, model.m33]]
         )
         self._inertia_inv = np.linalg.inv(inertia)
+        if (w_scale is None) != (w_phase_s is None):
+            raise ValueError("give both w_scale and w_phase_s, or neither")
+        self._rows: tuple[FloatArray, FloatArray] | None = (
+            None
+            if w_scale is None or w_phase_s is None
+            else (np.array(w_scale, dtype=float), np.array(w_phase_s, dtype=float))
+        )
+
+    def kernel_args(self, n: int) -> tuple[object, ...]:
+        """The arguments of the compiled `rk4_kernel` that describe the plant of n rows,
+        after the time, state, control and step: (unmodelled, disturbance, w_scale, w_phase_s)."""
+        rows = self._rows
+        if rows is None:
+            rows = np.ones(n), np.zeros(n)
+        elif rows[0].shape != (n,):
+            raise ValueError(f"this Dynamics has {rows[0].shape[0]} rows, the state {n}")
+        pert = self.perturbations
+        return (pert.unmodelled, pert.disturbance, *rows)
+
+    @property
+    def params(self) -> tuple[object, object]:
+        """(ModelParams, M⁻¹): the first two arguments of `rk4_kernel`."""
+        return self.model.params, self._inertia_inv
 
     def derivative(self, t_s: float, state: FloatArray, tau: FloatArray) -> FloatArray:
         out = np.empty_like(state, dtype=float)
-        pert = self.perturbations
         _derivative(
             self.model.params,
             self._inertia_inv,
             t_s,
             np.ascontiguousarray(state, dtype=float),
             np.ascontiguousarray(tau, dtype=float),
-            pert.unmodelled,
-            pert.disturbance,
+            *self.kernel_args(state.shape[0]),
             out,
         )
         return out
+
+    def unforced_force_history(self, t_s: FloatArray, nu: FloatArray) -> FloatArray:
+        """τ_w − C(ν)ν − D(ν)ν − g(ν) of (2), the right-hand side with τ = 0, of N rows at
+        every t_k: (K, N, 3) from t_s (K,) and ν (K, N, 3)."""
+        return _unforced_history(
+            self.model.params,
+            np.ascontiguousarray(t_s, dtype=float),
+            np.ascontiguousarray(nu, dtype=float),
+            *self.kernel_args(nu.shape[1]),
+        )
 
     def nu_dot(self, t_s: float, state: FloatArray, tau: FloatArray) -> FloatArray:
         """ν̇ alone (N, 3): the body accelerations at (t, x, τ)."""
         return self.derivative(t_s, state, tau)[:, 3:]
 
     def rk4_step(self, t_s: float, state: FloatArray, tau: FloatArray, dt_s: float) -> FloatArray:
-        pert = self.perturbations
-        return _rk4(
+        return rk4_kernel(
             self.model.params,
             self._inertia_inv,
             float(t_s),
             np.ascontiguousarray(state, dtype=float),
             np.ascontiguousarray(tau, dtype=float),
             float(dt_s),
-            pert.unmodelled,
-            pert.disturbance,
+            *self.kernel_args(state.shape[0]),
         )

@@ -1,25 +1,38 @@
-"""The fast in-process runner: plant and every vessel's controller in one loop.
+"""The fast in-process runner: plant and every vessel's controller in one compiled loop.
 
 It keeps the timing contract of `autopilot.fleet` (own state at step k, leader
 position at step k − 1), so its trajectories are those of the SITL stack in
 lockstep up to the float32 fields of the MAVLink messages. Optionally it adds
 seeded Gaussian noise to the LOS measurement [ρ, λ] fed to the controllers (the
 SITL stack has no measurement noise).
+
+`ClosedLoop` integrates one run or several independent runs of a scenario together
+(a batch, `vehicle_sim.batch`): the vessels of every run are the rows of one state
+array, stepped by the same kernels (`fleet_kernel`, `rk4_kernel`) inside one compiled
+loop, each run with its own gains, τ_w amplitude and phase, start poses and noise.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
-from autopilot.fleet import FleetControl
+from autopilot.fleet import FleetControl, measure
+from autopilot.formation_controller import formation_kernel
 from autopilot.gains import FormationGains, LeaderGains
-from vehicle_sim.dynamics import STATE_DIM, Dynamics, generalised_force
+from autopilot.leader import leader_kernel
+from vehicle_sim.dynamics import STATE_DIM, Dynamics, rk4_kernel
 from vehicle_sim.errors import ConfigError
 from vehicle_sim.metrics import position_errors
-from vehicle_sim.model import FloatArray, reduce_to_surge_yaw, surge_yaw_inertia
+from vehicle_sim.model import (
+    DisturbanceVariant,
+    FloatArray,
+    reduce_to_surge_yaw,
+    surge_yaw_inertia,
+)
 from vehicle_sim.scenario import Scenario
 
 
@@ -77,6 +90,202 @@ class RunRecord:
         )
 
 
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of a ClosedLoop: the scenario (its start poses), gains, τ_w and noise."""
+
+    scenario: Scenario
+    gains: FormationGains
+    disturbance: DisturbanceVariant = field(default_factory=DisturbanceVariant)
+    noise: MeasurementNoise = field(default_factory=MeasurementNoise)
+
+
+@dataclass(frozen=True)
+class Records:
+    """What the compiled loop writes, one row per step (all of a run, or a chunk of it).
+
+    The follower arrays have no rows when only states and controls are recorded."""
+
+    states: FloatArray  # (K, N, 6)
+    tau: FloatArray  # (K, N, 2)
+    s: FloatArray  # (K, F, 2)
+    s_d: FloatArray  # (K, F, 2)
+    nn_output: FloatArray  # (K, F, 2)
+    delta_hat: FloatArray  # (K, F, 2)
+    nu_d_dot: FloatArray  # (K, F, 2) [u̇_d, ṙ_d], for f_i of (38)
+
+    @classmethod
+    def empty(cls, steps: int, vessels: int, followers: int, with_followers: bool) -> Records:
+        k = steps if with_followers else 0
+        return cls(
+            np.empty((steps, vessels, STATE_DIM)),
+            np.empty((steps, vessels, 2)),
+            *(np.zeros((k, followers, 2)) for _ in range(5)),
+        )
+
+
+@njit(cache=True)
+def _gather(x: FloatArray, rows: FloatArray, first: int, last: int) -> FloatArray:
+    """Columns first..last − 1 of rows `rows` of x."""
+    out = np.empty((rows.shape[0], last - first))
+    for j in range(rows.shape[0]):
+        for c in range(first, last):
+            out[j, c - first] = x[rows[j], c]
+    return out
+
+
+@njit(cache=True)
+def _advance(
+    k0: int,
+    steps: int,
+    dt_s: float,
+    formation: tuple,
+    leaders: tuple,
+    formation_state: tuple,
+    leader_state: tuple,
+    x: FloatArray,
+    previous: FloatArray,
+    leader_of: FloatArray,
+    noise: FloatArray,
+    plant: tuple,
+    perturbation: tuple,
+    rec: tuple,
+    at: int,
+):
+    """Steps k0 .. k0 + steps − 1 of the closed loop; step k is recorded in row at + k − k0.
+
+    `noise` (steps, F, 2) or without rows (no noise). Returns the states to go on from."""
+    gains, params, model_based, observer, follower_rows, s_c = formation
+    leader_kernel_args, leader_rows = leaders
+    states, tau, s_rec, s_d_rec, nn_rec, dh_rec, nu_d_dot_rec = rec
+    with_followers = s_rec.shape[0] > 0
+    no_noise = np.zeros((0, 2))
+    for j in range(steps):
+        k, r = k0 + j, at + j
+        # FleetControl.step: own state at step k, the leader's position at k − 1
+        s = measure(
+            _gather(x, follower_rows, 0, 2),
+            _gather(previous, leader_of, 0, 2),
+            noise[j] if noise.shape[0] > 0 else no_noise,
+        )
+        (
+            s_d, varrho_hat, psi_d, u_d, r_d, w_hat, v_hat, s_hat, delta_l_hat,
+            tau_f, _, _, _, nn_output, nu_d_dot, delta_hat,
+        ) = formation_kernel(
+            gains, params, model_based, observer, *formation_state,
+            _gather(x, follower_rows, 2, 3)[:, 0], _gather(x, follower_rows, 3, 6), s, s_c, dt_s,
+        )  # fmt: skip
+        own = _gather(x, leader_rows, 0, 6)
+        a, surge_integral, heading_integral, tau_l, _, _ = leader_kernel(
+            leader_kernel_args, *leader_state, own[:, :2], own[:, 2], own[:, 3:], dt_s
+        )
+        u = np.zeros((x.shape[0], 2))
+        for i in range(follower_rows.shape[0]):
+            u[follower_rows[i]] = tau_f[i]
+        for i in range(leader_rows.shape[0]):
+            u[leader_rows[i]] = tau_l[i]
+        states[r] = x
+        tau[r] = u
+        if with_followers:
+            s_rec[r] = s
+            s_d_rec[r] = formation_state[0]
+            nn_rec[r] = nn_output
+            dh_rec[r] = delta_hat
+            nu_d_dot_rec[r] = nu_d_dot
+        formation_state = (s_d, varrho_hat, psi_d, u_d, r_d, w_hat, v_hat, s_hat, delta_l_hat)
+        leader_state = (a, surge_integral, heading_integral)
+        previous = x
+        x = rk4_kernel(plant[0], plant[1], k * dt_s, x, u, dt_s, *perturbation)
+    return formation_state, leader_state, x, previous
+
+
+class ClosedLoop:
+    """The plant and every controller of the runs `runs` of one scenario, as one array.
+
+    The runs must share the formation (vessels, leaders, commands, controllers, paths,
+    model, perturbation switches, limits); they may differ in start poses, gains, τ_w's
+    amplitude and phase and measurement noise. Row b·n + i is vessel i of run b.
+    """
+
+    def __init__(
+        self, runs: Sequence[RunSpec], dt_s: float, leader_gains: LeaderGains | None = None
+    ) -> None:
+        self.runs = tuple(runs)
+        self.dt_s = dt_s
+        first = self.runs[0].scenario
+        n = len(first.vessels)
+        self.fleet = FleetControl.stacked([(r.scenario, r.gains) for r in self.runs], leader_gains)
+        self.dynamics = Dynamics(
+            first.model,
+            first.perturbations,
+            np.repeat([r.disturbance.scale for r in self.runs], n),
+            np.repeat([r.disturbance.phase_s for r in self.runs], n),
+        )
+        # the row of each follower's leader (followers in FleetControl order: run by run)
+        self.leader_of = np.array(
+            [b * n + first.index[v.leader] for b in range(len(self.runs))
+             for v in first.vessels if v.leader is not None],
+            dtype=np.int64,
+        )  # fmt: skip
+        per_run = len(self.leader_of) // len(self.runs)
+        self._noise = [
+            (slice(b * per_run, (b + 1) * per_run),
+             np.array([r.noise.rho_std_m, r.noise.lambda_std_rad]),
+             np.random.default_rng(r.noise.seed))
+            for b, r in enumerate(self.runs)
+            if r.noise.active
+        ]  # fmt: skip
+        self.x = np.concatenate([r.scenario.initial_states() for r in self.runs])
+        self.previous = self.x
+        self.k = 0
+        self._state: tuple[tuple, tuple] | None = None
+
+    @property
+    def follower_count(self) -> int:
+        return len(self.leader_of)
+
+    def _draw_noise(self, steps: int) -> FloatArray:
+        if not self._noise:
+            return np.zeros((0, self.follower_count, 2))
+        noise = np.zeros((steps, self.follower_count, 2))
+        for rows, sigma, rng in self._noise:
+            count = rows.stop - rows.start
+            noise[:, rows] = sigma * rng.standard_normal((steps, count, 2))
+        return noise
+
+    def advance(self, steps: int, rec: Records, at: int) -> None:
+        """Integrate `steps` steps from step `self.k`, recording them in rows at, at + 1, …"""
+        noise = self._draw_noise(steps)
+        fleet = self.fleet
+        if self._state is None:  # step 0: the controllers start from the first measurement
+            s0 = measure(
+                np.ascontiguousarray(self.x[fleet.follower_rows, :2]),
+                np.ascontiguousarray(self.x[self.leader_of, :2]),
+                noise[0] if noise.shape[0] else np.zeros((0, 2)),
+            )
+            fleet.start(self.x, s0)
+            self._state = fleet.kernel_state()
+        formation, leaders = fleet.kernel_inputs()
+        formation_state, leader_state, self.x, self.previous = _advance(
+            self.k,
+            steps,
+            self.dt_s,
+            formation,
+            leaders,
+            *self._state,
+            self.x,
+            self.previous,
+            self.leader_of,
+            noise,
+            self.dynamics.params,
+            self.dynamics.kernel_args(len(self.x)),
+            (rec.states, rec.tau, rec.s, rec.s_d, rec.nn_output, rec.delta_hat, rec.nu_d_dot),
+            at,
+        )
+        self._state = formation_state, leader_state
+        self.k += steps
+
+
 def run(
     scenario: Scenario,
     gains: FormationGains,
@@ -85,68 +294,47 @@ def run(
     leader_gains: LeaderGains | None = None,
     progress: Callable[[int], None] | None = None,
     noise: MeasurementNoise | None = None,
+    disturbance: DisturbanceVariant | None = None,
 ) -> RunRecord:
     """Integrate the closed loop for `duration_s`; `progress(steps_done)` every 1 % of the run.
 
-    With `noise`, every step's LOS measurement gets N(0, σ²) added, σ = [σ_ρ, σ_λ].
+    With `noise`, every step's LOS measurement gets N(0, σ²) added, σ = [σ_ρ, σ_λ]. With
+    `disturbance`, the vessels feel its scale·τ_w(t + phase_s) instead of τ_w(t).
     """
     steps = round(duration_s / dt_s) + 1
-    fleet = FleetControl(scenario, scenario.vessels, gains, leader_gains)
-    dynamics = Dynamics(scenario.model, scenario.perturbations)
-    n, f = len(scenario.vessels), len(fleet.followers)
-    inertia_bar = surge_yaw_inertia(scenario.model)
-    states = np.empty((steps, n, STATE_DIM))
-    tau = np.empty((steps, n, 2))
-    s = np.zeros((steps, f, 2))
-    s_d = np.zeros((steps, f, 2))
-    nn_output = np.zeros((steps, f, 2))
-    delta_hat = np.zeros((steps, f, 2))
-    f_true = np.zeros((steps, f, 2))
-    leader_rows = np.array(
-        [scenario.index[v.leader] for v in fleet.followers if v.leader is not None], dtype=int
+    spec = RunSpec(
+        scenario, gains, disturbance or DisturbanceVariant(), noise or MeasurementNoise()
     )
-    x = scenario.initial_states()
-    previous = x
+    loop = ClosedLoop([spec], dt_s, leader_gains)
+    fleet = loop.fleet
+    n, f = len(scenario.vessels), loop.follower_count
+    rec = Records.empty(steps, n, f, with_followers=True)
     chunk = max(1, steps // 100)
-    noise = noise or MeasurementNoise()
-    sigma = np.array([noise.rho_std_m, noise.lambda_std_rad])
-    rng = np.random.default_rng(noise.seed) if noise.active else None
-    for k in range(steps):
-        t = k * dt_s
-        states[k] = x
-        s_noise = None if rng is None else sigma * rng.standard_normal((f, 2))
-        out = fleet.step(x, previous[leader_rows, :2], dt_s, s_noise)
-        tau[k] = out.tau
-        if out.followers is not None:
-            s[k], s_d[k] = out.s, out.s_d
-            nn_output[k] = out.followers.nn_output
-            delta_hat[k] = out.followers.delta_hat
-            nu_f = x[fleet.follower_rows, 3:]
-            zero = np.zeros((f, 2))
-            f_true[k] = (
-                reduce_to_surge_yaw(
-                    scenario.model,
-                    generalised_force(scenario.model, nu_f, zero, t, scenario.perturbations),
-                )
-                - inertia_bar * out.followers.nu_d_dot
-            )
-        previous = x
-        x = dynamics.rk4_step(t, x, out.tau, dt_s)
-        if progress is not None and (k + 1) % chunk == 0:
-            progress(k + 1)
+    while loop.k < steps:
+        loop.advance(min(chunk, steps - loop.k), rec, loop.k)
+        if progress is not None:
+            progress(loop.k)
+    t_s = np.arange(steps) * dt_s
+    # f_i of (38) from the truth: the right-hand side of (6) with τ = 0 at the true ν,
+    # less M̄[u̇_d, ṙ_d]
+    force = loop.dynamics.unforced_force_history(t_s, rec.states[:, :, 3:])
+    f_true = (
+        reduce_to_surge_yaw(scenario.model, force[:, fleet.follower_rows])
+        - surge_yaw_inertia(scenario.model) * rec.nu_d_dot
+    )
     return RunRecord(
         scenario=scenario,
         dt_s=dt_s,
-        t_s=np.arange(steps) * dt_s,
+        t_s=t_s,
         vessel_ids=np.array([v.id for v in scenario.vessels]),
-        states=states,
-        tau=tau,
+        states=rec.states,
+        tau=rec.tau,
         follower_ids=np.array([v.id for v in fleet.followers], dtype=int),
-        leader_rows=leader_rows,
-        s=s,
-        s_d=s_d,
+        leader_rows=loop.leader_of,
+        s=rec.s,
+        s_d=rec.s_d,
         s_c=fleet.s_c,
-        nn_output=nn_output,
-        delta_hat=delta_hat,
+        nn_output=rec.nn_output,
+        delta_hat=rec.delta_hat,
         f_true=f_true,
     )

@@ -117,6 +117,23 @@ class Perturbations:
 
 
 @dataclass(frozen=True)
+class DisturbanceVariant:
+    """Section V's τ_w(t) with another amplitude and phase: the vessels of a run feel
+    scale·τ_w(t + phase_s). τ_w sums several frequencies, so its phase is a shift of time.
+    (1, 0) is the paper's τ_w; a batch varies them per run (`asv-run --batch --vary`)."""
+
+    scale: float = 1.0
+    phase_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.scale) and self.scale >= 0 and math.isfinite(self.phase_s)):
+            raise ConfigError(
+                f"disturbance scale must be finite and >= 0 and its phase finite, got "
+                f"scale {self.scale}, phase {self.phase_s} s"
+            )
+
+
+@dataclass(frozen=True)
 class ActuatorLimits:
     surge_force_min_n: float = 0.0
     surge_force_max_n: float = 15.0
@@ -174,7 +191,7 @@ def unmodelled_force(u: float, v: float, r: float) -> tuple[float, float, float]
 
 @njit(cache=True)
 def disturbance_force(t_s: float) -> tuple[float, float, float]:
-    """τ_w(t) of Section V: the same for every vessel."""
+    """τ_w(t) of Section V (the same for every vessel of a run)."""
     return (
         -3.0 * math.cos(0.5 * t_s) * math.cos(t_s)
         + 0.3 * math.sin(0.3 * t_s) * math.cos(0.8 * t_s)

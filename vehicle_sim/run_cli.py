@@ -11,7 +11,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from autopilot.gains import gains_by_name
-from vehicle_sim import figures
+from vehicle_sim import batch, figures
 from vehicle_sim.cli_common import (
     add_scenario_options,
     non_negative_float,
@@ -19,6 +19,7 @@ from vehicle_sim.cli_common import (
     run_main,
     scenario_from_args,
 )
+from vehicle_sim.errors import ConfigError
 from vehicle_sim.inprocess import MeasurementNoise, RunRecord, run
 from vehicle_sim.recording import add_recording_options, recorder_from_args
 from vehicle_sim.run_output import fleet_metrics, write_metrics_json, write_trajectories_csv
@@ -42,7 +43,22 @@ def parser() -> argparse.ArgumentParser:
         default=0.0,
         help="std of Gaussian noise on the measured LOS angle λ, degrees (0)",
     )
-    p.add_argument("--seed", type=int, default=0, help="seed of the measurement noise (0)")
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of the measurement noise and of --vary (0)"
+    )
+    p.add_argument(
+        "--batch",
+        type=batch.run_count,
+        metavar="N",
+        help="run N variants of the scenario as one vectorised batch (README, 'Batch runs')",
+    )
+    p.add_argument(
+        "--vary",
+        action="append",
+        default=[],
+        metavar="NAME=LO:HI",
+        help="what the runs of a batch draw: NAME=VALUE, NAME=LO:HI or NAME=LO:HI:log",
+    )
     p.add_argument("--out", type=Path, default=None, help="run directory (runs/<scenario>)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -71,6 +87,11 @@ def _main(argv: list[str] | None) -> int:
     args = parser().parse_args(argv)
     scenario = scenario_from_args(args)
     gains = gains_by_name(args.gains)
+    noise = MeasurementNoise(args.noise_rho_m, math.radians(args.noise_lambda_deg), args.seed)
+    if args.batch is not None:
+        return batch.main(args, scenario, gains, noise)
+    if args.vary:
+        raise ConfigError("--vary needs --batch N")
     out = output_dir(args.out or Path("runs") / scenario.name)
     steps = round(args.duration / args.dt) + 1
     bar = tqdm(total=steps, unit="step", disable=args.quiet, desc=scenario.name, file=sys.stderr)
@@ -81,7 +102,6 @@ def _main(argv: list[str] | None) -> int:
         done[0] = k
 
     start = time.perf_counter()
-    noise = MeasurementNoise(args.noise_rho_m, math.radians(args.noise_lambda_deg), args.seed)
     record = run(scenario, gains, args.duration, args.dt, progress=progress, noise=noise)
     wall = time.perf_counter() - start
     bar.close()
