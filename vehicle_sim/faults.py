@@ -1,13 +1,16 @@
-"""Link faults as a tool: loss, duplication, reordering and delay of datagrams, seeded.
+"""Faults as a tool: loss, duplication, reordering and delay of datagrams (seeded), and
+killed or paused processes.
 
 Pure logic, no I/O: a `FaultInjector` takes what a link would send (or just received)
 and says what to deliver now and what later; the links (`vehicle_sim.sim_link` for
 the simulator's MAVLink links, `autopilot.bus` for the Zenoh measurements) apply it.
-The same seed gives the same faults.
+The same seed gives the same faults. `ProcessFault` is what the launcher does to an
+autopilot process at a given simulated time.
 """
 
 from __future__ import annotations
 
+import enum
 import math
 from collections import Counter
 from dataclasses import dataclass
@@ -103,3 +106,38 @@ class FaultInjector(Generic[T]):
     def next_due_s(self) -> float | None:
         """Wall time of the next delayed item, if any."""
         return min(t for t, _ in self._delayed) if self._delayed else None
+
+
+class ProcessAction(enum.Enum):
+    KILL = "kill"  # SIGKILL; restarted after `for_s` if given
+    PAUSE = "pause"  # SIGSTOP; SIGCONT after `for_s`
+
+
+@dataclass(frozen=True)
+class ProcessFault:
+    """A fault on one vessel's autopilot process at simulated time `at_s`."""
+
+    action: ProcessAction
+    vessel_id: int
+    at_s: float
+    for_s: float | None = None  # wall s until the restart (kill) or SIGCONT (pause)
+
+    @classmethod
+    def parse(cls, action: ProcessAction, text: str) -> ProcessFault:
+        """`ID@T` or `ID@T+D`: vessel ID at simulated second T, for D wall seconds."""
+        vessel, at, rest = text.partition("@")
+        start, plus, duration = rest.partition("+")
+        try:
+            fault = cls(action, int(vessel), float(start), float(duration) if plus else None)
+        except ValueError:
+            raise ConfigError(
+                f"--{action.value} {text!r}: expected ID@T or ID@T+D (vessel id, simulated "
+                "s, wall s)"
+            ) from None
+        if not at or not (math.isfinite(fault.at_s) and fault.at_s >= 0):
+            raise ConfigError(f"--{action.value} {text!r}: T must be a time >= 0 s")
+        if fault.for_s is not None and not (math.isfinite(fault.for_s) and fault.for_s > 0):
+            raise ConfigError(f"--{action.value} {text!r}: D must be a duration > 0 s")
+        if action is ProcessAction.PAUSE and fault.for_s is None:
+            raise ConfigError(f"--pause {text!r}: say for how long, ID@T+D")
+        return fault

@@ -17,6 +17,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
 from typing import IO
@@ -34,6 +35,7 @@ from vehicle_sim.cli_common import (
     scenario_from_args,
 )
 from vehicle_sim.errors import ConfigError
+from vehicle_sim.faults import LinkFaults, ProcessAction, ProcessFault
 from vehicle_sim.run_output import fleet_metrics, read_trajectories_csv, write_metrics_json
 from vehicle_sim.scenario import (
     Scenario,
@@ -79,6 +81,31 @@ def parser() -> argparse.ArgumentParser:
         "headless, recording DIR/gcs.tlog); quitting it ends the run",
     )
     p.add_argument("--autopilot-timeout", type=positive_float, default=1.0)
+    faults = p.add_argument_group("faults (see README, 'Faults')")
+    faults.add_argument(
+        "--link-faults",
+        default="",
+        metavar="SPEC",
+        help="on every simulator link, both ways: loss=P,duplicate=P,reorder=P,delay_ms=MS",
+    )
+    faults.add_argument(
+        "--zenoh-faults", default="", metavar="SPEC", help="on every follower's leader samples"
+    )
+    faults.add_argument("--fault-seed", type=int, default=0, help="seed of the link faults (0)")
+    faults.add_argument(
+        "--kill",
+        action="append",
+        default=[],
+        metavar="ID@T[+D]",
+        help="SIGKILL vessel ID's autopilot at simulated second T (restart it D wall s later)",
+    )
+    faults.add_argument(
+        "--pause",
+        action="append",
+        default=[],
+        metavar="ID@T+D",
+        help="SIGSTOP vessel ID's autopilot at simulated second T, SIGCONT D wall s later",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument(
         "--spawn", action="store_true", help="open a Rerun viewer (127.0.0.1) showing the run live"
@@ -94,6 +121,7 @@ class Stack:
         self.children: list[tuple[str, subprocess.Popen[str]]] = []
         self.lines: dict[str, list[str]] = {}  # stdout lines of the piped children
         self.events: dict[str, threading.Event] = {}
+        self.killed: set[str] = set()  # children killed on purpose (fault injection)
         self._logs: list[IO[str]] = []
 
     def start(
@@ -124,14 +152,18 @@ class Stack:
         """(name, last log line) of a child that already exited with an error."""
         for name, proc in self.children:
             code = proc.poll()
-            if code not in (None, 0):
+            if code not in (None, 0) and name not in self.killed:
                 lines = (self.out / f"{name}.log").read_text(encoding="utf-8").strip().splitlines()
                 return name, lines[-1] if lines else f"exit code {code}"
         return None
 
+    def process(self, name: str) -> subprocess.Popen[str]:
+        return next(proc for n, proc in self.children if n == name)
+
     def stop(self, grace_s: float = 5.0) -> None:
         for _, proc in self.children:
             if proc.poll() is None:
+                proc.send_signal(signal.SIGCONT)  # a paused child could not end
                 proc.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + grace_s
         for _, proc in self.children:
@@ -142,6 +174,55 @@ class Stack:
                 proc.wait()
         for log in self._logs:
             log.close()
+
+
+class FaultSchedule:
+    """The --kill and --pause faults of a run, done as the simulated time passes.
+
+    A killed autopilot restarted after D s comes back armed (an in-flight reboot with
+    ArduPilot's ARMING_REQUIRE = 0): its controller starts from a clean state."""
+
+    def __init__(self, faults: list[ProcessFault], stack: Stack, args: dict[int, list[str]]):
+        self.pending = sorted(faults, key=lambda f: f.at_s)
+        self.stack = stack
+        self.args = args  # each vessel's autopilot arguments
+        self.current = {vid: f"autopilot-{vid}" for vid in args}  # its live process's name
+        self.later: list[tuple[float, str, int]] = []  # (monotonic s, "restart"|"resume", id)
+        self.done: list[str] = []  # what was done, in order
+        self.restarts: Counter[int] = Counter()
+
+    def _note(self, text: str) -> None:
+        self.done.append(text)
+        tqdm.write(f"fault: {text}", file=sys.stderr)
+
+    def tick(self, t_s: float) -> None:
+        now = time.monotonic()
+        while self.pending and self.pending[0].at_s <= t_s:
+            f = self.pending.pop(0)
+            name = self.current[f.vessel_id]
+            proc = self.stack.process(name)
+            if f.action is ProcessAction.KILL:
+                self.stack.killed.add(name)
+                proc.kill()
+                self._note(f"vessel {f.vessel_id}'s autopilot killed at t = {t_s:.1f} s")
+                if f.for_s is not None:
+                    self.later.append((now + f.for_s, "restart", f.vessel_id))
+            else:
+                proc.send_signal(signal.SIGSTOP)
+                self._note(f"vessel {f.vessel_id}'s autopilot paused at t = {t_s:.1f} s")
+                self.later.append((now + (f.for_s or 0.0), "resume", f.vessel_id))
+        for item in [x for x in self.later if x[0] <= now]:
+            self.later.remove(item)
+            _, what, vid = item
+            if what == "resume":
+                self.stack.process(self.current[vid]).send_signal(signal.SIGCONT)
+                self._note(f"vessel {vid}'s autopilot resumed at t = {t_s:.1f} s")
+            else:
+                self.restarts[vid] += 1
+                name = f"autopilot-{vid}-restart{self.restarts[vid]}"
+                self.stack.start(name, "autopilot.cli", [*self.args[vid], "--armed-at-start"])
+                self.current[vid] = name
+                self._note(f"vessel {vid}'s autopilot restarted at t = {t_s:.1f} s")
 
 
 def _read_lines(stream: IO[str], lines: list[str], event: threading.Event) -> None:
@@ -193,17 +274,30 @@ def _start_gcs(
 def _main(argv: list[str] | None) -> int:
     args = parser().parse_args(argv)
     scenario = scenario_from_args(args)
+    LinkFaults.parse(args.link_faults)  # bad specs fail here, before any process starts
+    LinkFaults.parse(args.zenoh_faults)
+    process_faults = [ProcessFault.parse(ProcessAction.KILL, x) for x in args.kill] + [
+        ProcessFault.parse(ProcessAction.PAUSE, x) for x in args.pause
+    ]
+    for f in process_faults:
+        if f.vessel_id not in scenario.index:
+            raise ConfigError(f"--{f.action.value}: no vessel {f.vessel_id} in {scenario.name}")
     out = output_dir(args.out or Path("runs") / f"sitl-{scenario.name}").resolve()
     common = ["--scenario", args.scenario, "--dt", str(args.dt)]
     stack = Stack(out)
     try:
-        return _run(args, scenario, out, common, stack)
+        return _run(args, scenario, out, common, stack, process_faults)
     finally:
         stack.stop()
 
 
 def _run(
-    args: argparse.Namespace, scenario: Scenario, out: Path, common: list[str], stack: Stack
+    args: argparse.Namespace,
+    scenario: Scenario,
+    out: Path,
+    common: list[str],
+    stack: Stack,
+    process_faults: list[ProcessFault],
 ) -> int:
     gcs = _start_gcs(args, scenario, out, stack)
     clock = ["--realtime", "--speed", str(args.speed)] if args.realtime else []
@@ -220,6 +314,11 @@ def _run(
             str(args.autopilot_timeout),
             "--out",
             str(out),
+            "--wait-armed",  # step 0 once the ground station armed every vessel
+            "--link-faults",
+            args.link_faults,
+            "--fault-seed",
+            str(args.fault_seed),
             *clock,
             *(["--spawn"] if args.spawn else []),
         ],
@@ -242,28 +341,30 @@ def _run(
         ]
     controller = ["--controller", args.controller] if args.controller else []
     rt = ["--realtime"] if args.realtime else []
-    for v in scenario.vessels:
-        stack.start(
-            f"autopilot-{v.id}",
-            "autopilot.cli",
-            [
-                *common,
-                "--id",
-                str(v.id),
-                "--gains",
-                args.gains,
-                "--sim-port-base",
-                str(args.sim_port_base),
-                "--gcs-port-base",
-                str(args.gcs_port_base),
-                "--gcs-address",
-                f"127.0.0.1:{args.gcs_port}",
-                "--armed-at-start",
-                *zenoh,
-                *controller,
-                *rt,
-            ],
-        )
+    zenoh_faults = ["--zenoh-faults", args.zenoh_faults, "--fault-seed", str(args.fault_seed)]
+    autopilot_args = {
+        v.id: [
+            *common,
+            "--id",
+            str(v.id),
+            "--gains",
+            args.gains,
+            "--sim-port-base",
+            str(args.sim_port_base),
+            "--gcs-port-base",
+            str(args.gcs_port_base),
+            "--gcs-address",
+            f"127.0.0.1:{args.gcs_port}",
+            *zenoh,
+            *zenoh_faults,
+            *controller,
+            *rt,
+        ]
+        for v in scenario.vessels
+    }
+    for vid, a in autopilot_args.items():
+        stack.start(f"autopilot-{vid}", "autopilot.cli", a)  # disarmed: the GCS arms them
+    schedule = FaultSchedule(process_faults, stack, autopilot_args)
     steps = round(args.duration / args.dt) + 1
     bar = tqdm(
         total=steps,
@@ -286,6 +387,7 @@ def _run(
             k = int(progress[-1].split()[1])
             bar.update(k - shown)
             shown = k
+        schedule.tick(shown * args.dt)
     bar.close()
     if sim.returncode != 0:
         raise ConfigError(f"simulator failed: {stack.failed() or sim.returncode}")
@@ -301,6 +403,13 @@ def _run(
         "wall_s": status["wall_s"],
         "real_time_factor": status["real_time_factor"],
         "lockstep": not args.realtime,
+        "faults": {
+            "link": args.link_faults,
+            "zenoh": args.zenoh_faults,
+            "seed": args.fault_seed,
+            "processes": schedule.done,
+            "link_injected": status.get("faults"),
+        },
     }
     write_metrics_json(out / "metrics.json", header, metrics)
     print(

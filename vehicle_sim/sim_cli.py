@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import signal
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -19,8 +21,9 @@ from vehicle_sim.cli_common import (
     run_main,
     scenario_from_args,
 )
+from vehicle_sim.faults import LinkFaults
 from vehicle_sim.recording import add_recording_options, recorder_from_args
-from vehicle_sim.run_output import write_trajectories_csv
+from vehicle_sim.run_output import TrajectoryWriter
 from vehicle_sim.sim_link import SimLink
 from vehicle_sim.simulator import ClockConfig, Simulator
 from vehicle_sim.sitl_protocol import SIM_PORT_BASE
@@ -54,6 +57,13 @@ def parser() -> argparse.ArgumentParser:
         action="store_true",
         help="start only once every autopilot is armed (by the ground station)",
     )
+    p.add_argument(
+        "--link-faults",
+        default="",
+        metavar="SPEC",
+        help="faults on every vessel's link, both ways: loss=P,duplicate=P,reorder=P,delay_ms=MS",
+    )
+    p.add_argument("--fault-seed", type=int, default=0, help="seed of the injected faults (0)")
     p.add_argument("--out", type=Path, default=Path("runs/sim"), help="directory for outputs")
     add_recording_options(p)
     return p
@@ -78,24 +88,30 @@ def _main(argv: list[str] | None) -> int:
         wait_armed=args.wait_armed,
     )
     ids = [v.id for v in scenario.vessels]
-    link = SimLink(args.host, args.port_base, ids, scenario.limits)
+    faults = LinkFaults.parse(args.link_faults, args.fault_seed)
+    link = SimLink(args.host, args.port_base, ids, scenario.limits, faults)
     recorder = recorder_from_args(args, scenario, out)
+    trajectories = TrajectoryWriter(out / "trajectories.csv", np.array(ids))
+
+    def on_steps(t_s: np.ndarray, states: np.ndarray, tau: np.ndarray) -> None:
+        trajectories.append(t_s, states, tau)  # as the run goes: a killed run keeps its past
+        if recorder is not None:
+            recorder.log_plant(t_s, states, tau)
+
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     print(f"READY {' '.join(map(str, link.ports))}", flush=True)
-    sim = Simulator(scenario, clock, link)
+    # a new reset counter per simulator process: autopilots see a restarted simulator
+    sim = Simulator(scenario, clock, link, reset_counter=int(time.time()) % 256)
     try:
         sim.wait_for_autopilots()
-        result = sim.run(
-            lambda k, total: print(f"PROGRESS {k} {total}", flush=True),
-            None if recorder is None else recorder.log_plant,
-        )
+        result = sim.run(lambda k, total: print(f"PROGRESS {k} {total}", flush=True), on_steps)
     except KeyboardInterrupt:
         result = sim.result
     finally:
         link.close()
+        trajectories.close()
         if recorder is not None:
             recorder.close()  # SIGTERM and Ctrl-C too: the file gets its footer
-    write_trajectories_csv(out / "trajectories.csv", result.t_s, ids, result.states, result.tau)
     status = {
         "steps": len(result.t_s),
         "planned_steps": sim.steps,
@@ -106,6 +122,10 @@ def _main(argv: list[str] | None) -> int:
         "late_frames": {str(k): v for k, v in result.late_frames.items()},
         "step_latency_us_p50": _percentile(result.step_latency_us, 50),
         "step_latency_us_p99": _percentile(result.step_latency_us, 99),
+        "resent_states": result.resent_states,
+        "faults": {"config": dataclasses.asdict(faults), "injected": link.fault_counts()}
+        if link.faults is not None
+        else None,
         "recording_s": None if recorder is None else recorder.busy_s,
         "links": {
             str(vid): {"received": s.received, "rejected": s.rejected}

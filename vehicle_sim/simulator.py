@@ -8,6 +8,10 @@ Clock modes:
 An autopilot silent for longer than `autopilot_timeout_s` gets zero thrust and
 is no longer waited for, so one dead process never stalls the others; it
 rejoins with its next valid frame. Timeouts are logged and counted.
+In lockstep a state whose controls have not come back is sent again after
+max(`resend_min_s`, 4 × the running mean state-to-controls latency), as
+ArduPilot's SITL resends a frame: a lost datagram costs a few ms, not the timeout.
+An autopilot answers a repeated state with the controls it already computed.
 """
 
 from __future__ import annotations
@@ -64,6 +68,7 @@ class ClockConfig:
     autopilot_timeout_s: float = 1.0
     connect_timeout_s: float = 30.0
     wait_armed: bool = False  # step 0 only once every autopilot's HEARTBEAT says armed
+    resend_min_s: float = 0.005  # lockstep: earliest resend of a state not answered
 
 
 @dataclass
@@ -76,6 +81,7 @@ class SimResult:
     late_frames: dict[int, int] = field(default_factory=dict)
     # lockstep: wall µs from a vessel's state leaving the simulator to its controls arriving
     step_latency_us: list[float] = field(default_factory=list)
+    resent_states: int = 0  # lockstep: states sent again because no controls came back
 
     @property
     def real_time_factor(self) -> float:
@@ -103,6 +109,7 @@ class Simulator:
         self.silent = [False] * n
         self.rejoining = [False] * n
         self.result = SimResult(np.zeros(0), self.states[:0], self.tau[:0])
+        self._latency_mean_s = 0.0  # running mean of the step latency (resend timing)
 
     def _ready(self, i: int) -> bool:
         return self.link.peers[i] is not None and (self.link.armed[i] or not self.clock.wait_armed)
@@ -147,13 +154,18 @@ class Simulator:
                 self.rejoining[i] = True  # alive again: wait for it from the next step on
             return False
         tau[i] = frame.tau if frame.armed else 0.0
-        self.result.step_latency_us.append(1e6 * (time.perf_counter() - sent_s[i]))
+        if sent_s[i] > 0:  # not resent: a latency of the stack, not of a lost datagram
+            latency_s = time.perf_counter() - sent_s[i]
+            self.result.step_latency_us.append(1e6 * latency_s)
+            self._latency_mean_s += 0.02 * (latency_s - self._latency_mean_s)
         if self.silent[i]:
             log.info("vessel %d: autopilot back in lockstep", self.ids[i])
         self.silent[i] = self.rejoining[i] = False
         return True
 
-    def _exchange_lockstep(self, t_usec: int, tau: FloatArray, sent_s: list[float]) -> None:
+    def _exchange_lockstep(
+        self, t_usec: int, tau: FloatArray, sent_s: list[float], frames: list[StateFrame]
+    ) -> None:
         """Wait for this step's controls of every live or rejoining vessel (up to the timeout).
 
         The sockets are read every step, even when no vessel is waited for, so silent
@@ -167,9 +179,18 @@ class Simulator:
         for rec in self.link.poll(0.0 if waiting else self.clock.dt_s):
             if self._handle(rec, t_usec, tau, sent_s):
                 waiting.discard(rec.index)
-        deadline = time.monotonic() + self.clock.autopilot_timeout_s
-        while waiting and (remaining := deadline - time.monotonic()) > 0:
-            for rec in self.link.poll(remaining):
+        now = time.monotonic()
+        deadline = now + self.clock.autopilot_timeout_s
+        resend_s = max(self.clock.resend_min_s, 4.0 * self._latency_mean_s)
+        resend_at = now + resend_s
+        while waiting and (remaining := deadline - (now := time.monotonic())) > 0:
+            if now >= resend_at:  # lost on the way there or back: send it again
+                for i in waiting:
+                    self.link.send_state(i, frames[i])
+                    self.result.resent_states += 1
+                    sent_s[i] = -1.0
+                resend_at = now + resend_s
+            for rec in self.link.poll(min(remaining, resend_at - now)):
                 if self._handle(rec, t_usec, tau, sent_s):
                     waiting.discard(rec.index)
         for i in waiting:
@@ -203,12 +224,13 @@ class Simulator:
             for k in range(self.steps):
                 t_usec = k * step_us
                 sent_s = []
+                frames = [StateFrame(t_usec, x[i], self.reset_counter) for i in range(n)]
                 for i in range(n):
-                    self.link.send_state(i, StateFrame(t_usec, x[i], self.reset_counter))
+                    self.link.send_state(i, frames[i])
                     sent_s.append(time.perf_counter())
                 tau = np.zeros((n, 2))
                 if c.lockstep:
-                    self._exchange_lockstep(t_usec, tau, sent_s)
+                    self._exchange_lockstep(t_usec, tau, sent_s, frames)
                 else:
                     next_wall = start + (k + 1) * c.dt_s / c.speed
                     while (remaining := next_wall - time.monotonic()) > 0:

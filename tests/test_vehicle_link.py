@@ -1,0 +1,392 @@
+"""End to end: each autopilot is a MAVLink vehicle to a ground station (real processes,
+real UDP on 127.0.0.1, pymavlink as the ground station)."""
+
+from __future__ import annotations
+
+import math
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+from sitl_helpers import SitlStack, port_plan
+
+from autopilot.modes import Mode
+from vehicle_sim.sitl_protocol import mavlink, new_codec, parse_datagram
+
+pytestmark = [pytest.mark.e2e, pytest.mark.usefixtures("warm_jit_cache")]
+
+LEADER, FOLLOWER = 5, 1
+SCENARIO_TOML = """
+name = "pair"
+model = "do-pan"
+[perturbations]  # calm water: a disarmed hull stays where it is
+unmodelled = false
+disturbance = false
+[[vessels]]
+id = 5
+north_m = 4.0
+east_m = 0.0
+yaw_deg = 0.0
+path = { kind = "line", speed_m_s = 0.3 }
+[[vessels]]
+id = 1
+north_m = 0.0
+east_m = 4.0
+leader = 5
+range_m = 2.0
+bearing_deg = -45.0
+"""
+GCS_SYSTEM_ID = 255
+
+
+class GroundStation:
+    """The test's ground station: one UDP socket where the vessels send telemetry."""
+
+    def __init__(self, port: int, vessel_ports: dict[int, int]) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", port))
+        self.sock.settimeout(0.1)
+        self.codec = new_codec(GCS_SYSTEM_ID, mavlink.MAV_COMP_ID_MISSIONPLANNER)
+        self._parser = new_codec(GCS_SYSTEM_ID, mavlink.MAV_COMP_ID_MISSIONPLANNER)
+        self.vessel_ports = vessel_ports
+        self.latest: dict[tuple[int, str], mavlink.MAVLink_message] = {}
+        self.texts: list[tuple[int, str]] = []  # every STATUSTEXT received: (vessel, text)
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def send(self, vessel_id: int, msg: mavlink.MAVLink_message) -> None:
+        self.sock.sendto(msg.pack(self.codec), ("127.0.0.1", self.vessel_ports[vessel_id]))
+
+    def wait_for(
+        self, match: Callable[[mavlink.MAVLink_message], bool], timeout_s: float = 10.0
+    ) -> mavlink.MAVLink_message | None:
+        """The first message received that `match`es, or None after timeout_s."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                data = self.sock.recv(2048)
+            except TimeoutError:
+                continue
+            for msg in parse_datagram(self._parser, data):
+                if msg is None or isinstance(msg, mavlink.MAVLink_bad_data):
+                    continue
+                self.latest[(msg.get_srcSystem(), msg.get_type())] = msg
+                if msg.get_type() == "STATUSTEXT":
+                    self.texts.append((msg.get_srcSystem(), msg.text))
+                if match(msg):
+                    return msg
+        return None
+
+    def wait_type(
+        self,
+        vessel_id: int,
+        kind: str,
+        where: Callable[[mavlink.MAVLink_message], bool] = lambda m: True,
+        timeout_s: float = 10.0,
+    ) -> mavlink.MAVLink_message:
+        msg = self.wait_for(
+            lambda m: m.get_srcSystem() == vessel_id and m.get_type() == kind and where(m),
+            timeout_s,
+        )
+        assert msg is not None, f"no {kind} from vessel {vessel_id} within {timeout_s} s"
+        return msg
+
+    def command(
+        self, vessel_id: int, command: int, *params: float, target: int | None = None
+    ) -> int | None:
+        """COMMAND_LONG; the MAV_RESULT of its COMMAND_ACK, or None if none came."""
+        p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
+        sysid = vessel_id if target is None else target
+        self.send(vessel_id, self.codec.command_long_encode(sysid, 1, command, 0, *p))
+        ack = self.wait_for(
+            lambda m: (
+                m.get_type() == "COMMAND_ACK"
+                and m.get_srcSystem() == vessel_id
+                and m.command == command
+            ),
+            2.0,
+        )
+        return None if ack is None else ack.result
+
+    def set_param(self, vessel_id: int, name: str, value: float) -> float | None:
+        """PARAM_SET; the value of the PARAM_VALUE that answers it, or None."""
+        self.send(
+            vessel_id,
+            self.codec.param_set_encode(
+                vessel_id, 1, name.encode(), value, mavlink.MAV_PARAM_TYPE_REAL32
+            ),
+        )
+        reply = self.wait_for(
+            lambda m: (
+                m.get_type() == "PARAM_VALUE"
+                and m.get_srcSystem() == vessel_id
+                and m.param_id == name
+            ),
+            2.0,
+        )
+        return None if reply is None else reply.param_value
+
+    def heartbeat(self, vessel_id: int) -> None:
+        self.send(
+            vessel_id,
+            self.codec.heartbeat_encode(
+                mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE
+            ),
+        )
+
+
+def start_pair(tmp_path: Path, stack: SitlStack, armed: tuple[int, ...] = ()) -> GroundStation:
+    """A leader and a follower (disarmed unless in `armed`), real time × 4, telemetry to the
+    test's ground-station socket."""
+    scenario = tmp_path / "pair.toml"
+    scenario.write_text(SCENARIO_TOML, encoding="utf-8")
+    stack.scenario = str(scenario)
+    ports = port_plan(2)
+    sim = stack.start_sim(ports.sim_base, duration_s=600.0, extra=["--realtime", "--speed", "4"])
+    sim.wait_line("READY", 30.0)
+    gcs = GroundStation(ports.gcs, {LEADER: ports.gcs_base, FOLLOWER: ports.gcs_base + 1})
+    for vid in (LEADER, FOLLOWER):
+        args = stack.autopilot_args(vid, ports.sim_base, ports.zenoh_base)
+        if vid not in armed:
+            args.remove("--armed-at-start")
+        args[args.index("--gcs-address") + 1] = f"127.0.0.1:{ports.gcs}"
+        stack.start(f"autopilot-{vid}", "autopilot.cli", [*args, "--realtime"])
+    return gcs
+
+
+@pytest.fixture
+def fleet(tmp_path: Path, sitl_stack: SitlStack) -> Iterator[GroundStation]:
+    gcs = start_pair(tmp_path, sitl_stack)
+    try:
+        yield gcs
+    finally:
+        gcs.close()
+
+
+def _speed(msg: mavlink.MAVLink_message) -> float:
+    return math.hypot(msg.vx, msg.vy)
+
+
+def test_vessels_look_like_mavlink_vehicles_and_boot_disarmed(fleet: GroundStation):
+    for vid, mode in ((LEADER, Mode.LEADER_PATH), (FOLLOWER, Mode.FORMATION)):
+        hb = fleet.wait_type(vid, "HEARTBEAT", timeout_s=30.0)
+        assert hb.type == mavlink.MAV_TYPE_SURFACE_BOAT
+        assert hb.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        assert not hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        assert hb.custom_mode == mode and hb.system_status == mavlink.MAV_STATE_STANDBY
+        status = fleet.wait_type(vid, "SYS_STATUS")
+        assert status.onboard_control_sensors_health & mavlink.MAV_SYS_STATUS_GEOFENCE
+        fleet.wait_type(vid, "ATTITUDE")
+        pos = fleet.wait_type(vid, "GLOBAL_POSITION_INT")
+        assert abs(pos.lat / 1e7 - 63.44) < 1e-3 and abs(pos.lon / 1e7 - 10.40) < 1e-3
+    time.sleep(2.0)
+    local = fleet.wait_type(LEADER, "LOCAL_POSITION_NED")
+    assert abs(local.x - 4.0) < 0.05 and abs(local.y) < 0.05, "a disarmed vessel moved"
+    assert local.time_boot_ms > 1000  # the simulated time goes on
+
+
+def test_arm_and_modes_answered_and_followed(fleet: GroundStation):
+    fleet.wait_type(FOLLOWER, "HEARTBEAT", timeout_s=30.0)
+    arm = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+    set_mode = mavlink.MAV_CMD_DO_SET_MODE
+    custom = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    # refusals change nothing
+    assert fleet.command(LEADER, arm, math.nan) == mavlink.MAV_RESULT_DENIED
+    assert fleet.command(LEADER, arm, 1.0, target=42) is None  # not addressed to it
+    assert fleet.command(LEADER, set_mode, custom, Mode.FAILSAFE) == mavlink.MAV_RESULT_DENIED
+    assert fleet.command(FOLLOWER, set_mode, custom, Mode.LEADER_PATH) == mavlink.MAV_RESULT_DENIED
+    unsupported = mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH
+    assert fleet.command(LEADER, unsupported) == mavlink.MAV_RESULT_UNSUPPORTED
+    hb = fleet.wait_type(LEADER, "HEARTBEAT")
+    assert not hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    assert hb.custom_mode == Mode.LEADER_PATH
+
+    for vid in (LEADER, FOLLOWER):
+        assert fleet.command(vid, arm, 1.0) == mavlink.MAV_RESULT_ACCEPTED
+        fleet.wait_type(
+            vid, "HEARTBEAT", lambda m: m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        )
+    moving = fleet.wait_type(LEADER, "LOCAL_POSITION_NED", lambda m: _speed(m) > 0.1, 20.0)
+    assert moving.vx > 0.1  # heading north on its line
+    named = fleet.wait_type(FOLLOWER, "NAMED_VALUE_FLOAT", lambda m: m.name == "rho_err")
+    assert math.isfinite(named.value)
+
+    assert fleet.command(LEADER, set_mode, custom, Mode.HOLD) == mavlink.MAV_RESULT_ACCEPTED
+    fleet.wait_type(LEADER, "HEARTBEAT", lambda m: m.custom_mode == Mode.HOLD)
+    # HOLD: zero thrust, the hull coasts to a stop
+    fleet.wait_type(LEADER, "LOCAL_POSITION_NED", lambda m: _speed(m) < 0.05, 40.0)
+    ok = fleet.command(LEADER, set_mode, custom, Mode.LEADER_PATH)
+    assert ok == mavlink.MAV_RESULT_ACCEPTED
+    fleet.wait_type(LEADER, "LOCAL_POSITION_NED", lambda m: _speed(m) > 0.1, 30.0)
+    assert fleet.command(LEADER, arm, 0.0) == mavlink.MAV_RESULT_ACCEPTED
+    fleet.wait_type(
+        LEADER, "HEARTBEAT", lambda m: not m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    )
+
+
+def test_parameter_protocol(fleet: GroundStation):
+    fleet.wait_type(FOLLOWER, "HEARTBEAT", timeout_s=30.0)
+    fleet.send(FOLLOWER, fleet.codec.param_request_list_encode(FOLLOWER, 1))
+    values: dict[int, mavlink.MAVLink_message] = {}
+    count = None
+    deadline = time.monotonic() + 10.0
+    while (count is None or len(values) < count) and time.monotonic() < deadline:
+        msg = fleet.wait_type(FOLLOWER, "PARAM_VALUE")
+        count = msg.param_count
+        values[msg.param_index] = msg
+    assert count is not None and sorted(values) == list(range(count))
+    names = {m.param_id: m.param_value for m in values.values()}
+    assert names["FORM_RANGE_M"] == pytest.approx(2.0)
+    assert names["FORM_BEAR_DEG"] == pytest.approx(-45.0)
+    assert names["FORM_LEADER"] == LEADER and names["SYSID_THISMAV"] == FOLLOWER
+    assert all(len(n) <= 16 for n in names)
+
+    fleet.send(FOLLOWER, fleet.codec.param_request_read_encode(FOLLOWER, 1, b"CTL_KS_RHO", -1))
+    read = fleet.wait_type(FOLLOWER, "PARAM_VALUE", lambda m: m.param_id == "CTL_KS_RHO")
+    assert read.param_value == pytest.approx(1.0)
+
+    # refused: out of range, NaN, read-only; the old value is echoed, nothing changes
+    assert fleet.set_param(FOLLOWER, "FORM_RANGE_M", 1e6) == pytest.approx(2.0)
+    assert fleet.set_param(FOLLOWER, "FORM_RANGE_M", math.nan) == pytest.approx(2.0)
+    assert fleet.set_param(FOLLOWER, "FORM_LEADER", 3.0) == LEADER
+    assert fleet.set_param(FOLLOWER, "NO_SUCH_PARAM", 1.0) is None
+    assert any(
+        vid == FOLLOWER and "unknown parameter 'NO_SUCH_PARAM'" in text for vid, text in fleet.texts
+    ), fleet.texts
+    # accepted: the formation reshapes towards the new range
+    assert fleet.set_param(FOLLOWER, "CTL_KS_RHO", 1.5) == pytest.approx(1.5)
+    assert fleet.set_param(FOLLOWER, "CTL_KS_RHO", 1.0) == pytest.approx(1.0)
+    assert fleet.set_param(FOLLOWER, "FORM_RANGE_M", 4.0) == pytest.approx(4.0)
+    arm = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+    for vid in (LEADER, FOLLOWER):
+        assert fleet.command(vid, arm, 1.0) == mavlink.MAV_RESULT_ACCEPTED
+
+    deadline = time.monotonic() + 60.0
+    while time.monotonic() < deadline and abs(_range_m(fleet) - 4.0) > 0.5:
+        pass
+    final = _range_m(fleet)
+    assert abs(final - 4.0) <= 0.5, f"range {final:.2f} m, commanded 4 m"
+
+
+def test_ground_station_lost_holds(fleet: GroundStation):
+    fleet.wait_type(LEADER, "HEARTBEAT", timeout_s=30.0)
+    assert fleet.set_param(LEADER, "GCS_FS_TIMEOUT", 1.0) == pytest.approx(1.0)
+    assert fleet.set_param(LEADER, "GCS_FS_ACTION", 2.0) == 0.0  # refused: out of range
+    assert fleet.set_param(LEADER, "GCS_FS_ACTION", 1.0) == 1.0
+    fleet.heartbeat(LEADER)
+    # then silence: HOLD after the timeout, and the vessel says why
+    fleet.wait_type(LEADER, "HEARTBEAT", lambda m: m.custom_mode == Mode.HOLD)
+    assert any(
+        vid == LEADER and text.startswith("HOLD: ground station lost") for vid, text in fleet.texts
+    ), fleet.texts
+
+
+def _range_m(gcs: GroundStation) -> float:
+    a = gcs.wait_type(LEADER, "LOCAL_POSITION_NED")
+    b = gcs.wait_type(FOLLOWER, "LOCAL_POSITION_NED")
+    return math.hypot(a.x - b.x, a.y - b.y)
+
+
+class MavProxy:
+    """MAVProxy, headless: commands on its standard input, its output collected."""
+
+    def __init__(self, master: str, state_dir: Path) -> None:
+        exe = Path(sys.executable).with_name("mavproxy.py")  # the test extra installs it
+        assert exe.exists(), "MAVProxy is not installed (pip install '.[test]')"
+        state_dir.mkdir(parents=True, exist_ok=True)
+        self.proc = subprocess.Popen(
+            [
+                sys.executable,
+                str(exe),
+                f"--master={master}",
+                "--state-basedir",
+                str(state_dir),
+                "--cmd=set param_ftp 0",
+            ],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            bufsize=1,
+            cwd=state_dir,
+        )
+        self.lines: list[str] = []
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip())
+
+    def send(self, command: str) -> int:
+        """Type a command; the number of output lines before it (for `wait`)."""
+        assert self.proc.stdin is not None
+        mark = len(self.lines)
+        self.proc.stdin.write(command + "\n")
+        self.proc.stdin.flush()
+        return mark
+
+    def wait(self, text: str, timeout_s: float = 20.0, after: int = 0) -> str:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for line in self.lines[after:]:
+                if text in line:
+                    return line
+            time.sleep(0.05)
+        tail = "\n".join(self.lines[-30:])
+        raise AssertionError(f"MAVProxy never printed {text!r}; its last lines:\n{tail}")
+
+    def close(self) -> None:
+        self.proc.kill()
+        self.proc.wait(10)
+
+
+def test_mavproxy_detects_arms_commands_and_sets_parameters(tmp_path: Path, sitl_stack: SitlStack):
+    """A real third-party ground station against one follower (the leader is armed at start)."""
+    gcs = start_pair(tmp_path, sitl_stack, armed=(LEADER,))
+    mavproxy = MavProxy(f"udpout:127.0.0.1:{gcs.vessel_ports[FOLLOWER]}", tmp_path / "mavproxy")
+    try:
+        mavproxy.wait(f"Detected vehicle {FOLLOWER}:1", 60.0)
+        mavproxy.wait("Mode FOLLOW", 20.0)  # our FORMATION is Rover's FOLLOW number
+        start_range = _range_m(gcs)
+
+        at = mavproxy.send("arm throttle")
+        mavproxy.wait("ARMED", after=at)
+        mavproxy.wait("COMPONENT_ARM_DISARM: ACCEPTED", after=at)
+        gcs.wait_type(
+            FOLLOWER, "HEARTBEAT", lambda m: m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        )
+        gcs.wait_type(FOLLOWER, "LOCAL_POSITION_NED", lambda m: _speed(m) > 0.1, 30.0)
+
+        at = mavproxy.send("mode HOLD")
+        mavproxy.wait("Mode HOLD", after=at)
+        gcs.wait_type(FOLLOWER, "HEARTBEAT", lambda m: m.custom_mode == Mode.HOLD)
+        gcs.wait_type(FOLLOWER, "LOCAL_POSITION_NED", lambda m: _speed(m) < 0.05, 60.0)
+        at = mavproxy.send("mode FOLLOW")
+        mavproxy.wait("Mode FOLLOW", after=at)
+        gcs.wait_type(FOLLOWER, "HEARTBEAT", lambda m: m.custom_mode == Mode.FORMATION)
+
+        at = mavproxy.send("param show FORM_RANGE_M")
+        assert mavproxy.wait("FORM_RANGE_M", after=at).split()[-1] == "2.0"
+        at = mavproxy.send("param set FORM_RANGE_M 4")
+        gcs.wait_type(
+            FOLLOWER,
+            "PARAM_VALUE",
+            lambda m: m.param_id == "FORM_RANGE_M" and m.param_value == 4.0,
+        )
+        at = mavproxy.send("param show FORM_RANGE_M")
+        assert mavproxy.wait("FORM_RANGE_M", after=at).split()[-1] == "4.0"
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline and abs(_range_m(gcs) - 4.0) > 0.5:
+            pass
+        final = _range_m(gcs)
+        assert abs(final - 4.0) <= 0.5, f"range {start_range:.2f} -> {final:.2f} m, commanded 4"
+    finally:
+        mavproxy.close()
+        gcs.close()
