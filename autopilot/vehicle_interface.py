@@ -176,6 +176,11 @@ def _decode_command(msg: mavlink.MAVLink_command_long_message) -> Request:
 # --- messages a vessel sends ---------------------------------------------------------------
 
 
+def _int16(x: float) -> int:
+    """A cm/s field of GLOBAL_POSITION_INT (int16), saturated rather than overflowed."""
+    return max(-32768, min(32767, round(x)))
+
+
 class VehicleInterface:
     """Encodes one vessel's messages for its ground station."""
 
@@ -233,8 +238,8 @@ class VehicleInterface:
                 round(lon * 1e7),
                 0,
                 0,
-                round(vn * 100),
-                round(ve * 100),
+                _int16(vn * 100),
+                _int16(ve * 100),
                 0,
                 heading_cdeg,
             ).pack(c),

@@ -114,6 +114,31 @@ def port_plan(vessels: int) -> Ports:
     )
 
 
+def sitl_command(out: Path, duration_s: float, ports: Ports, *extra: str) -> list[str]:
+    """`asv-sitl` on `paper-line` with every port of the stack on the test's port plan."""
+    return [
+        sys.executable,
+        "-m",
+        "vehicle_sim.launch",
+        "--scenario",
+        "paper-line",
+        "--duration",
+        str(duration_s),
+        "--out",
+        str(out),
+        "--quiet",
+        "--sim-port-base",
+        str(ports.sim_base),
+        "--zenoh-port-base",
+        str(ports.zenoh_base),
+        "--gcs-port-base",
+        str(ports.gcs_base),
+        "--gcs-port",
+        str(ports.gcs),
+        *extra,
+    ]
+
+
 # --------------------------------------------------------------------------- logs
 
 _LOG_TIME = re.compile(r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) ")
@@ -539,3 +564,19 @@ def follower_errors(scenario: Scenario, csv: Path) -> dict[int, np.ndarray]:
         )
         for v in scenario.followers
     }
+
+
+def gap_to_reference(csv: Path, ref: inprocess.RunRecord) -> dict[int, tuple[float, float]]:
+    """Per vessel id, the largest distance (m) between its positions in trajectories.csv
+    and in the in-process run `ref`, and the time (s) where it happens."""
+    t, ids, states, _ = read_trajectories_csv(csv)
+    assert len(t) == len(ref.t_s), f"{len(t)} steps, the in-process run has {len(ref.t_s)}"
+    np.testing.assert_allclose(t, ref.t_s, atol=1e-9)
+    rows = {int(v): k for k, v in enumerate(ids)}
+    ref_rows = {int(v): k for k, v in enumerate(ref.vessel_ids)}
+    worst = {}
+    for vid in rows:
+        gap = states[:, rows[vid], :2] - ref.states[:, ref_rows[vid], :2]
+        dist = np.hypot(gap[:, 0], gap[:, 1])
+        worst[vid] = (float(dist.max()), float(t[dist.argmax()]))
+    return worst

@@ -18,9 +18,11 @@ from sitl_helpers import (
     SitlStack,
     bounded_run,
     follower_errors,
+    gap_to_reference,
     log_time,
     port_plan,
     read_text,
+    sitl_command,
     unbindable_ports,
     wait_for_log,
     wait_in_lockstep,
@@ -39,32 +41,6 @@ N = len(SCENARIO.vessels)
 FOLLOWERS = [v.id for v in SCENARIO.followers]
 LEADER = 5
 LAUNCHER_TIMEOUT_S = 150.0
-
-
-def launcher(out: Path, duration_s: float, sim_base: int, zenoh_base: int, *extra: str):
-    """asv-sitl on a port plan (`port_plan`: ground-station ports follow the Zenoh ones)."""
-    n = len(load_scenario("paper-line").vessels)
-    return [
-        sys.executable,
-        "-m",
-        "vehicle_sim.launch",
-        "--scenario",
-        "paper-line",
-        "--duration",
-        str(duration_s),
-        "--out",
-        str(out),
-        "--quiet",
-        "--sim-port-base",
-        str(sim_base),
-        "--zenoh-port-base",
-        str(zenoh_base),
-        "--gcs-port-base",
-        str(zenoh_base + n),
-        "--gcs-port",
-        str(zenoh_base + 2 * n),
-        *extra,
-    ]
 
 
 def assert_clean_exit(result, out: Path) -> None:
@@ -87,7 +63,7 @@ def assert_no_leftovers(markers: list[str], pgid: int, udp=(), tcp=()) -> None:
 def test_launcher_end_to_end(tmp_path):
     ports = port_plan(N)
     out = tmp_path / "run"
-    cmd = launcher(out, 30, ports.sim_base, ports.zenoh_base)
+    cmd = sitl_command(out, 30, ports)
     with bounded_run(cmd, LAUNCHER_TIMEOUT_S) as result:
         assert_clean_exit(result, out)
         sim_ports = [ports.sim_base + i for i in range(N)]
@@ -124,21 +100,12 @@ def test_launcher_lockstep_matches_inprocess_runner(tmp_path, record_property):
     duration = 60.0
     ports = port_plan(N)
     out = tmp_path / "run"
-    cmd = launcher(out, duration, ports.sim_base, ports.zenoh_base)
+    cmd = sitl_command(out, duration, ports)
     with bounded_run(cmd, LAUNCHER_TIMEOUT_S) as result:
         assert_clean_exit(result, out)
-    t, ids, states, _ = read_trajectories_csv(out / "trajectories.csv")
     ref = inprocess.run(SCENARIO, gains_by_name("default"), duration, 0.01)
-    assert len(t) == len(ref.t_s)
-    np.testing.assert_allclose(t, ref.t_s, atol=1e-9)
-    rows = {int(v): k for k, v in enumerate(ids)}
-    ref_rows = {int(v): k for k, v in enumerate(ref.vessel_ids)}
     status = json.loads((out / "sim_status.json").read_text())
-    worst = {}
-    for v in SCENARIO.vessels:
-        gap = states[:, rows[v.id], :2] - ref.states[:, ref_rows[v.id], :2]
-        dist = np.hypot(gap[:, 0], gap[:, 1])
-        worst[v.id] = (float(dist.max()), float(t[dist.argmax()]))
+    worst = gap_to_reference(out / "trajectories.csv", ref)
     max_diff = max(d for d, _ in worst.values())
     record_property("max_position_difference_m", max_diff)
     print(f"\nSITL vs in-process, max position difference per vessel (m, at t s): {worst}")
@@ -159,7 +126,7 @@ def test_cold_start_lockstep_matches_inprocess_runner(tmp_path):
     ports = port_plan(N)
     out = tmp_path / "run"
     env = {**ENV, "NUMBA_CACHE_DIR": str(tmp_path / "empty-jit-cache")}
-    cmd = launcher(out, duration, ports.sim_base, ports.zenoh_base)
+    cmd = sitl_command(out, duration, ports)
     with bounded_run(cmd, LAUNCHER_TIMEOUT_S, env=env) as result:
         assert_clean_exit(result, out)
     t, ids, states, _ = read_trajectories_csv(out / "trajectories.csv")
@@ -181,7 +148,7 @@ def test_launcher_through_zenoh_router(tmp_path):
     ports = port_plan(N)
     out = tmp_path / "run"
     router = f"tcp/127.0.0.1:{ports.spare}"
-    cmd = launcher(out, 15, ports.sim_base, ports.zenoh_base, "--zenoh-router", router)
+    cmd = sitl_command(out, 15, ports, "--zenoh-router", router)
     with bounded_run(cmd, LAUNCHER_TIMEOUT_S) as result:
         assert_clean_exit(result, out)
         assert_no_leftovers(
@@ -309,7 +276,7 @@ def test_sim_port_already_in_use(tmp_path, program):
     ports = port_plan(N)
     out = tmp_path / "run"
     if program == "launcher":
-        cmd = launcher(out, 5, ports.sim_base, ports.zenoh_base)
+        cmd = sitl_command(out, 5, ports)
     else:
         cmd = [
             sys.executable,

@@ -38,6 +38,10 @@ SIM_PORT_BASE = 4560  # vessel at index i of the scenario: SIM_PORT_BASE + i (PX
 LOCKSTEP_FLAG = 1
 ARMED_FLAG = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 _NAN21 = [math.nan] * 21
+# A state beyond these is not a surface vessel's: refused like a non-finite one
+MAX_POSITION_M = 1e6
+MAX_SPEED_M_S = 100.0
+MAX_YAW_RATE_RAD_S = 100.0
 
 
 class ProtocolError(ValueError):
@@ -132,6 +136,13 @@ def decode_state(msg: mavlink.MAVLink_odometry_message) -> StateFrame:
     q0, q3 = msg.q[0], msg.q[3]
     if not _finite(msg.x, msg.y, msg.vx, msg.vy, msg.yawspeed, q0, q3) or (q0 == 0 and q3 == 0):
         raise ProtocolError("non-finite ODOMETRY")
+    if (
+        max(abs(msg.x), abs(msg.y)) > MAX_POSITION_M
+        or max(abs(msg.vx), abs(msg.vy)) > MAX_SPEED_M_S
+    ):
+        raise ProtocolError("implausible ODOMETRY")
+    if abs(msg.yawspeed) > MAX_YAW_RATE_RAD_S:
+        raise ProtocolError("implausible ODOMETRY")
     psi = 2.0 * math.atan2(q3, q0)
     return StateFrame(
         msg.time_usec,
