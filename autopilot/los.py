@@ -24,16 +24,20 @@ def wrap(angle_rad: float) -> float:
     return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
 
 
+RHO_MIN_M = 1e-3  # a follower on top of its leader: ρ held here (B(ρ) of (12) has 1/ρ)
+
+
 @njit(cache=True)
 def los_measurement(follower_ne: FloatArray, leader_ne: FloatArray) -> FloatArray:
     """s = [ρ, λ] of (10) from positions alone: (8) range, (9) angle; shape (F, 2).
 
-    Compiled, so that the kernels call it too."""
+    ρ is at least RHO_MIN_M (the laws divide by it). Compiled, so that the kernels call
+    it too."""
     s = np.empty((follower_ne.shape[0], 2))
     for f in range(follower_ne.shape[0]):
         dx = leader_ne[f, 0] - follower_ne[f, 0]
         dy = leader_ne[f, 1] - follower_ne[f, 1]
-        s[f, 0], s[f, 1] = math.hypot(dx, dy), math.atan2(dy, dx)
+        s[f, 0], s[f, 1] = max(math.hypot(dx, dy), RHO_MIN_M), math.atan2(dy, dx)
     return s
 
 

@@ -5,7 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from autopilot.los import formation_point, los_measurement, los_rate, wrap_angle
+from autopilot.fleet import FleetControl
+from autopilot.gains import gains_by_name
+from autopilot.los import RHO_MIN_M, formation_point, los_measurement, los_rate, wrap_angle
+from vehicle_sim.scenario import load_scenario
 
 
 def random_states(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -134,3 +137,15 @@ def test_wrap_angle_range():
     # π maps to −π (the range is half-open)
     assert wrap_angle(np.pi) == pytest.approx(-np.pi, abs=1e-15)
     assert float(wrap_angle(2.5 * np.pi)) == pytest.approx(0.5 * np.pi, abs=1e-12)
+
+
+def test_follower_on_top_of_its_leader_gives_finite_commands():
+    """ρ = 0 (a follower exactly at its leader's position, e.g. forged states): ρ is held
+    at RHO_MIN_M, so the laws, which divide by ρ, give finite commands instead of failing."""
+    s = los_measurement(np.array([[4.0, 0.0]]), np.array([[4.0, 0.0]]))
+    assert s[0, 0] == RHO_MIN_M and np.isfinite(s).all()
+    sc = load_scenario("paper-line")
+    fleet = FleetControl(sc, (sc.vessel(1),), gains_by_name("default"))
+    for _ in range(3):
+        tau = fleet.step(np.array([[4.0, 0.0, 0.0, 0.0, 0.0, 0.0]]), np.array([[4.0, 0.0]]), 0.01)
+        assert np.isfinite(tau.tau).all()
