@@ -472,6 +472,26 @@ def bounded_run(
 
 
 @contextlib.contextmanager
+def running(cmd: Sequence[str]) -> Iterator[subprocess.Popen]:
+    """cmd in its own process group; whatever is left of the group is killed on leaving."""
+    popen = subprocess.Popen(
+        list(map(str, cmd)),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        stdin=subprocess.DEVNULL,
+        text=True,
+        env=ENV,
+        start_new_session=True,
+    )
+    try:
+        yield popen
+    finally:
+        kill_group(popen.pid)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            popen.communicate(timeout=30)
+
+
+@contextlib.contextmanager
 def bounded_udp(port: int = 0) -> Iterator[socket.socket]:
     """A UDP socket bound to 127.0.0.1:port (0: any free port), closed on leaving."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

@@ -11,17 +11,13 @@ socket.
 
 from __future__ import annotations
 
-import contextlib
 import signal
 import subprocess
-import sys
 import time
-from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
 from proc_sockets import InetSocket, cmdline, descendants, process_sockets, python_module
-from sitl_helpers import ENV, Ports, kill_group, port_plan, read_text, wait_no_leftovers
+from sitl_helpers import Ports, port_plan, read_text, running, sitl_command, wait_no_leftovers
 
 from vehicle_sim.scenario import load_scenario
 
@@ -35,50 +31,6 @@ SAMPLES = 8  # socket snapshots taken while the fleet runs, SAMPLE_GAP_S apart
 SAMPLE_GAP_S = 0.25
 READY_TIMEOUT_S = 90.0
 STOP_TIMEOUT_S = 30.0
-
-
-def launcher_cmd(out: Path, ports: Ports, router: str | None) -> list[str]:
-    cmd = [
-        sys.executable,
-        "-m",
-        "vehicle_sim.launch",
-        "--scenario",
-        "paper-line",
-        "--duration",
-        "120",  # simulated: much longer than the test needs, ended by SIGINT
-        "--out",
-        str(out),
-        "--quiet",
-        "--sim-port-base",
-        str(ports.sim_base),
-        "--zenoh-port-base",
-        str(ports.zenoh_base),
-        "--gcs-port-base",
-        str(ports.gcs_base),
-        "--gcs-port",
-        str(ports.gcs),
-    ]
-    return cmd + (["--zenoh-router", router] if router else [])
-
-
-@contextlib.contextmanager
-def running(cmd: list[str]) -> Iterator[subprocess.Popen]:
-    """cmd in its own process group; whatever is left of the group is killed on leaving."""
-    popen = subprocess.Popen(
-        cmd,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        stdin=subprocess.DEVNULL,
-        text=True,
-        env=ENV,
-        start_new_session=True,
-    )
-    try:
-        yield popen
-    finally:
-        kill_group(popen.pid)
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            popen.communicate(timeout=30)
 
 
 def stack_processes(launcher_pid: int) -> dict[int, str]:
@@ -163,7 +115,9 @@ def test_every_socket_of_a_running_stack_is_on_loopback(tmp_path, topology):
     router = f"tcp/{LOOPBACK}:{ports.spare}" if topology == "router" else None
     router_port = ports.spare if router else None
     out = tmp_path / "run"
-    with running(launcher_cmd(out, ports, router)) as launcher:
+    with running(
+        sitl_command(out, 120, ports, *(["--zenoh-router", router] if router else []))
+    ) as launcher:
         deadline = time.monotonic() + READY_TIMEOUT_S
         while True:
             roles = stack_processes(launcher.pid)

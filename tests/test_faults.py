@@ -23,9 +23,9 @@ from sitl_helpers import (
     bounded_run,
     follower_errors,
     gap_to_reference,
-    kill_group,
     port_plan,
     read_text,
+    running,
     sitl_command,
     wait_for_log,
     wait_in_lockstep,
@@ -190,16 +190,7 @@ def test_interrupted_run_keeps_its_outputs(tmp_path: Path):
     and hold the run up to the interruption."""
     out = tmp_path / "run"
     cmd = sitl_command(out, 300.0, port_plan(N))
-    popen = subprocess.Popen(
-        cmd,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        stdin=subprocess.DEVNULL,
-        text=True,
-        env=ENV,
-        start_new_session=True,
-    )
-    try:
+    with running(cmd) as popen:
         deadline = time.monotonic() + 120.0
         while time.monotonic() < deadline:
             csv = out / "trajectories.csv"
@@ -208,8 +199,6 @@ def test_interrupted_run_keeps_its_outputs(tmp_path: Path):
             time.sleep(0.5)
         popen.send_signal(signal.SIGINT)
         _, err = popen.communicate(timeout=60)
-    finally:
-        kill_group(popen.pid)
     assert popen.returncode != 0 and "Traceback" not in err, err[-2000:]
     t, ids, states, _ = read_trajectories_csv(out / "trajectories.csv")
     assert t[-1] > 3.0 and np.isfinite(states).all()
