@@ -10,7 +10,8 @@ Every entity holds one quantity, with one instance per vessel (scenario order) o
 per follower, named in the legend and labelled on the map: few entities, so few
 chunks. What only the controllers know gets the same entities when it is logged
 for every follower at once (`log_followers`), and an entity per follower, suffixed
-`/<id>`, when it comes one follower at a time (`log_follower`, e.g. telemetry).
+`/<id>`, when it comes one follower at a time (`log_follower`, e.g. telemetry: the
+ground station's recording of a SITL run, `gcs.recording`).
 
 | path | archetype | instances | what |
 |---|---|---|---|
@@ -26,11 +27,19 @@ for every follower at once (`log_followers`), and an entity per follower, suffix
 | `/series/rho/filtered`, `/series/lambda/filtered` | Scalars | followers | s_d = c/(s+c)·s_c |
 | `/series/nn_u/nn`, `/series/nn_r/nn` | Scalars | followers | NN output Ŵᵀσ(V̂ᵀξ) of (39) |
 | `/series/nn_u/f_true`, `/series/nn_r/f_true` | Scalars | followers | f_i of (38) (truth) |
+| `/series/rho_err/error`, `/series/lambda_err/error` | Scalars | followers | s − s_d |
+| `/series/varrho_0/estimate`, `/series/varrho_1/estimate` | Scalars | followers | ϱ̂ of (20) |
+| `/series/rho/command_set`, `/series/lambda/command_set` | Scalars | followers | ρ_c, λ_c set |
+| `/map/targets/<id>` | Points2D | one follower | its point for a command set |
 
-"true" ρ, λ are computed from the true positions of the same step; the controller
-measures against its leader's position one step earlier (and, in `asv-run`, may add
-noise). Map coordinates are x = east (m), y = −north (m): the 2-D view's y axis
-points down, so north is up and the picture is not mirrored.
+The last four come one follower at a time only (entities suffixed `/<id>`, from
+`log_follower` and `log_target`): s − s_d = [ρ − ρ_d (m), λ − λ_d (deg)], ϱ̂ (m/s), and
+a command [ρ_c, λ_c] set at run time, which the plant's `/map/targets` and
+`/series/*/command` (the scenario's) do not know of. "true" ρ, λ are computed from the
+true positions of the same step; the controller measures against its leader's position
+one step earlier (and, in `asv-run`, may add noise). Map coordinates are x = east (m),
+y = −north (m): the 2-D view's y axis points down, so north is up and the picture is
+not mirrored.
 """
 
 from __future__ import annotations
@@ -38,10 +47,8 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
-import shutil
 import socket
 import subprocess
-import sys
 import time
 import uuid
 from collections.abc import Iterator, Sequence
@@ -56,11 +63,11 @@ import rerun.blueprint as rrb
 from autopilot.los import formation_point, los_measurement
 from vehicle_sim.errors import ConfigError
 from vehicle_sim.model import FloatArray
+from vehicle_sim.rerun_cli import RRD_NAME, rerun_executable
 from vehicle_sim.scenario import Scenario
 
 log = logging.getLogger("asv-recording")
 
-RRD_NAME = "formation.rrd"  # in every run directory
 TIMELINE = "sim_time"
 VIEWER_HOST = "127.0.0.1"
 
@@ -90,7 +97,11 @@ _KINDS: dict[str, tuple[str, Rgb, float]] = {
     "filtered": ("_d", _WHITE, 0.35),
     "nn": ("", _WHITE, 0.0),
     "f_true": (" (truth)", _WHITE, 0.6),
+    "error": ("", _WHITE, 0.0),
+    "estimate": ("", _WHITE, 0.0),
+    "command_set": ("_c set", _WHITE, 0.5),
 }
+_DEGREES = ("lambda", "lambda_err")  # the entity subtrees logged in degrees
 
 # what the controllers know: (argument, kind of series, (entity subtree, legend symbol) of
 # its two columns)
@@ -99,6 +110,9 @@ _CONTROLLER = (
     ("s_d", "filtered", (("rho", "ρ"), ("lambda", "λ"))),
     ("nn_output", "nn", (("nn_u", "NN"), ("nn_r", "NN"))),
     ("f_true", "f_true", (("nn_u", "f_u"), ("nn_r", "f_r"))),
+    ("s_e", "error", (("rho_err", "ρ − ρ_d"), ("lambda_err", "λ − λ_d"))),
+    ("varrho_hat", "estimate", (("varrho_0", "ϱ̂₀"), ("varrho_1", "ϱ̂₁"))),
+    ("s_c", "command_set", (("rho", "ρ"), ("lambda", "λ"))),
 )
 
 # the time-series views, in tabs of two: (tab, ((entity subtree, title), ...))
@@ -107,6 +121,8 @@ _TABS = (
     ("speeds u, r", (("u", "u (m/s)"), ("r", "r (rad/s)"))),
     ("efforts τ", (("tau_u", "τ_u (N)"), ("tau_r", "τ_r (N·m)"))),
     ("NN vs f_i", (("nn_u", "surge: NN output, f_u"), ("nn_r", "yaw: NN output, f_r"))),
+    ("errors s − s_d", (("rho_err", "ρ − ρ_d (m)"), ("lambda_err", "λ − λ_d (deg)"))),
+    ("ϱ̂ of (20)", (("varrho_0", "ϱ̂₀, ρ channel (m/s)"), ("varrho_1", "ϱ̂₁, λ channel (m/s)"))),
 )
 
 
@@ -159,7 +175,7 @@ def _listening(port: int) -> bool:
 def viewer_command(port: int) -> list[str]:
     """The command that starts a Rerun viewer serving gRPC on 127.0.0.1:port only
     (`rerun` binds 0.0.0.0 by default, and so does `rr.spawn`)."""
-    exe = shutil.which("rerun", path=str(Path(sys.executable).parent)) or shutil.which("rerun")
+    exe = rerun_executable()
     if exe is None:
         raise ConfigError("--spawn: no `rerun` executable found (it comes with rerun-sdk)")
     return [exe, "--bind", VIEWER_HOST, "--port", str(port), "--expect-data-soon"]
@@ -174,7 +190,8 @@ class FormationRecorder:
     `log_plant` takes what the simulator knows, in consecutive chunks of steps;
     `log_followers` and `log_follower` take what only the controllers know (every
     follower at once, or one follower's values at a time, e.g. from telemetry with
-    t_s = time_boot_ms / 1000). Several processes may record the same run under the
+    t_s = time_boot_ms / 1000); `log_target` draws a follower's formation point for a
+    command set at run time. Several processes may record the same run under the
     same `recording_id` into their own files, merged afterwards with
     `rerun rrd merge a.rrd b.rrd -o run.rrd`.
     """
@@ -221,7 +238,6 @@ class FormationRecorder:
         self._streams = [s for s in (self._file, self._viewer) if s is not None]
         for stream in self._streams:
             stream.send_recording_name(scenario.name)
-        self._log_map_styles()
 
     # ------------------------------------------------------------------ set-up
 
@@ -283,7 +299,9 @@ class FormationRecorder:
         )
 
     def _log_map_styles(self) -> None:
-        """Colours, labels and sizes of the map entities, logged once as static components."""
+        """Colours, labels and sizes of the plant's map entities, logged as static components
+        with its first rows (a recorder that logs no plant, e.g. the ground station's,
+        writes none of its entities)."""
         rows = self._follower_rows
         f_colors = [self._colors[i] for i in rows]
         half_beam = self.config.hull_beam_m / 2
@@ -315,6 +333,7 @@ class FormationRecorder:
             ),
         ):
             self._log_static(path, style)
+            self._styled.add(path)
 
     # ------------------------------------------------------------------ logging
 
@@ -377,6 +396,8 @@ class FormationRecorder:
                 f"of {n} vessels"
             )
         with self._busy():
+            if "/map/hulls" not in self._styled:
+                self._log_map_styles()
             keep, last = _decimate(t, self.config.rate_hz, self._last_tick.get((None, "plant")))
             if keep.any():
                 self._log_plant_rows(t[keep], states[keep], tau[keep])
@@ -431,11 +452,15 @@ class FormationRecorder:
         s_d: FloatArray | None = None,
         nn_output: FloatArray | None = None,
         f_true: FloatArray | None = None,
+        s_e: FloatArray | None = None,
+        varrho_hat: FloatArray | None = None,
+        s_c: FloatArray | None = None,
     ) -> None:
         """Log what one follower's controller knows at times t_s (K,) or at one time: any
         of s (measured [ρ, λ]), s_d (filtered command [ρ_d, λ_d]), nn_output (Ŵᵀσ(V̂ᵀξ)
-        of (39), [surge, yaw]) and f_true (f_i of (38)), each (K, 2) or (2,); λ in rad.
-        Entities `/series/<quantity>/<kind>/<id>`. Each argument is decimated on its
+        of (39), [surge, yaw]), f_true (f_i of (38)), s_e (s − s_d), varrho_hat (ϱ̂ of
+        (20)) and s_c (a command [ρ_c, λ_c] set at run time), each (K, 2) or (2,); λ in
+        rad. Entities `/series/<quantity>/<kind>/<id>`. Each argument is decimated on its
         own, so they may come in separate calls (e.g. one telemetry message each). Not
         flushed: see `flush`.
         """
@@ -443,7 +468,15 @@ class FormationRecorder:
             raise ValueError(f"log_follower: vessel {vessel_id} is not a follower")
         t = np.asarray(t_s, dtype=np.float64).reshape(-1)
         given: dict[str, FloatArray] = {}
-        for name, values in (("s", s), ("s_d", s_d), ("nn_output", nn_output), ("f_true", f_true)):
+        for name, values in (
+            ("s", s),
+            ("s_d", s_d),
+            ("nn_output", nn_output),
+            ("f_true", f_true),
+            ("s_e", s_e),
+            ("varrho_hat", varrho_hat),
+            ("s_c", s_c),
+        ):
             if values is not None:
                 given[name] = np.asarray(values, dtype=np.float64).reshape(-1, 1, 2)
                 if len(given[name]) != len(t):
@@ -451,6 +484,41 @@ class FormationRecorder:
                         f"log_follower: {name} has {len(given[name])} rows for {len(t)} times"
                     )
         self._log_controller(vessel_id, [vessel_id], t, given)
+
+    def log_target(
+        self, vessel_id: int, t_s: FloatArray, leader_ne: FloatArray, s_c: FloatArray
+    ) -> None:
+        """One follower's formation point p_j − ρ_c[cos λ_c, sin λ_c] at times t_s (K,),
+        from its leader's positions leader_ne (K, 2) [north, east] then and a command s_c
+        (K, 2) [ρ_c, λ_c] (λ in rad) set at run time: entity `/map/targets/<id>`, labelled
+        `F<id>* set` (the plant's `/map/targets` draws the scenario's command). Decimated
+        like the series; not flushed."""
+        if vessel_id not in self._follower_ids:
+            raise ValueError(f"log_target: vessel {vessel_id} is not a follower")
+        t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+        ne = np.asarray(leader_ne, dtype=np.float64).reshape(-1, 2)
+        command = np.asarray(s_c, dtype=np.float64).reshape(-1, 2)
+        if not len(t) == len(ne) == len(command):
+            raise ValueError(f"log_target: {len(t)} times, {len(ne)} positions, {len(command)}")
+        key = (vessel_id, "target")
+        with self._busy():
+            keep, last = _decimate(t, self.config.rate_hz, self._last_tick.get(key))
+            self._last_tick[key] = last
+            if not keep.any():
+                return
+            path = f"/map/targets/{vessel_id}"
+            if path not in self._styled:
+                row = self.scenario.index[vessel_id]
+                style = rr.Points2D.from_fields(
+                    colors=[_mix(self._colors[row], _WHITE, _KINDS["command_set"][2])],
+                    labels=[f"{self._labels[row]}* set"],
+                    radii=[self.config.hull_beam_m / 2],
+                    draw_order=25.0,
+                )
+                self._log_static(path, style)
+                self._styled.add(path)
+            point = formation_point(ne[keep], command[keep, 0], command[keep, 1])
+            self._send(path, t[keep], rr.Points2D.columns(positions=_to_map(point)))
 
     def log_followers(
         self,
@@ -496,7 +564,7 @@ class FormationRecorder:
                 if keep.any():
                     for col, (leaf, symbol) in enumerate(leaves):
                         names, colors = self._follower_style(rows, symbol, kind)
-                        values = given[name][keep, :, col] * (_DEG if leaf == "lambda" else 1.0)
+                        values = given[name][keep, :, col] * (_DEG if leaf in _DEGREES else 1.0)
                         path = f"/series/{leaf}/{kind}{suffix}"
                         self._scalars(path, t[keep], values, names, colors)
                 self._last_tick[key] = last
@@ -544,13 +612,16 @@ class FormationRecorder:
 
 
 def add_recording_options(p: argparse.ArgumentParser) -> None:
-    """--spawn, --no-rrd, --recording-id: the recording options of asv-run and asv-sim."""
+    """--spawn, --no-rrd, --rrd, --recording-id: the recording options of asv-run and asv-sim."""
     p.add_argument(
         "--spawn",
         action="store_true",
         help="open a Rerun viewer (gRPC on 127.0.0.1 only) and stream the run to it",
     )
     p.add_argument("--no-rrd", action="store_true", help=f"do not write {RRD_NAME}")
+    p.add_argument(
+        "--rrd", type=Path, default=None, metavar="PATH", help=f"the file (DIR/{RRD_NAME})"
+    )
     p.add_argument(
         "--recording-id",
         default=None,
@@ -562,11 +633,11 @@ def recorder_from_args(
     args: argparse.Namespace, scenario: Scenario, out: Path
 ) -> FormationRecorder | None:
     """The recorder that the options of `add_recording_options` ask for, writing
-    out/formation.rrd; None with --no-rrd and no --spawn."""
+    --rrd (default out/formation.rrd); None with --no-rrd and no --spawn."""
     if args.no_rrd and not args.spawn:
         return None
     return FormationRecorder(
-        None if args.no_rrd else out / RRD_NAME,
+        None if args.no_rrd else args.rrd or out / RRD_NAME,
         scenario,
         args.recording_id or str(uuid.uuid4()),
         spawn=args.spawn,
