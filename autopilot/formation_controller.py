@@ -70,6 +70,7 @@ class _Gains(NamedTuple):
     pch1: float
     pch2: float
     reverse_surge: bool
+    reverse_max: float
     deadband: float
     l1_1: float  # L1 of (O1), 1/s
     l1_2: float
@@ -114,6 +115,7 @@ def _kernel_gains(gains: FormationGains, limits: ActuatorLimits, model: VesselMo
         pch1=gains.pch_inertia[0],
         pch2=gains.pch_inertia[1],
         reverse_surge=gains.reverse_surge,
+        reverse_max=gains.reverse_surge_max_m_s,
         deadband=gains.omega_deadband_m_s,
         l1_1=gains.eso_l1[0],
         l1_2=gains.eso_l1[1],
@@ -218,7 +220,7 @@ def _virtual(
         vr_dot1 = g.gamma_varrho * (y1 * seb1 - g.k_varrho * varrho_hat[1])
     # (21), unwrapped against ψ_ref (controller_notes pitfall 2)
     offset = wrap(lam + math.atan2(w1, w0) - psi_ref)
-    if g.reverse_surge and abs(offset) > 0.5 * math.pi:
+    if g.reverse_surge and abs(offset) > 0.5 * math.pi and math.hypot(w0, w1) < g.reverse_max:
         offset -= math.copysign(math.pi, offset)  # the other root of (21)-(22): ū < 0
     if math.hypot(w0, w1) < g.deadband:
         offset = 0.0

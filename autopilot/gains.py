@@ -43,6 +43,9 @@ class FormationGains:
     # False is the paper's ū = ‖ω̄‖ ≥ 0 with ψ̄ = λ + atan2(ω̄); True takes the other root,
     # ψ̄ + π and ū < 0, so an overshooting follower slows down instead of turning round.
     reverse_surge: bool
+    # ... but only while ‖ω̄‖ is below this (m/s): a follower far from its slot and facing
+    # away turns round (ū < 0 needs τ_u < 0, which the thrusters cannot give).
+    reverse_surge_max_m_s: float
     # Below this ‖ω̄‖ (m/s) the heading of ω̄ is meaningless and ψ̄ holds ψ_d.
     omega_deadband_m_s: float
     # Extended-state observer (O1)-(O2) of the `nn-dsc-observer` law (beyond the paper; the
@@ -103,6 +106,7 @@ PAPER = FormationGains(
     seed=0,
     pch_inertia=(25.8, 2.76),
     reverse_surge=False,
+    reverse_surge_max_m_s=1e9,  # (reverse_surge is off)
     omega_deadband_m_s=1e-6,
 )
 
@@ -114,6 +118,7 @@ DEFAULT = replace(
     k_v=0.02,
     v_init_std=0.1,
     reverse_surge=True,
+    reverse_surge_max_m_s=1.0,
     omega_deadband_m_s=0.02,
 )
 

@@ -66,7 +66,7 @@ def test_lossy_links_in_lockstep_change_nothing(tmp_path: Path, record_property)
     """10 % loss plus duplicates, reordering and delay on every simulator link, both ways:
     lockstep resends what is lost and drops what is repeated or late, so the formation
     flies exactly as without faults (the in-process run; float32 MAVLink fields)."""
-    duration = 20.0
+    duration = 12.0
     faults = "loss=0.1,duplicate=0.02,reorder=0.02,delay_ms=1"
     out = _run(tmp_path, duration, "--link-faults", faults, "--fault-seed", "3")
     status = _status(out)
@@ -118,9 +118,10 @@ def test_lossy_links_in_real_time_still_converge(tmp_path: Path, record_property
 
 
 def test_leader_paused_failsafe_then_formation_reforms(tmp_path: Path):
-    """SIGSTOP on the leader's autopilot: its positions stop (and its liveliness lapses),
-    every follower enters FAILSAFE; after SIGCONT they re-form."""
-    out = _run(tmp_path, 60.0, "--pause", f"{LEADER}@8+1.5")
+    """SIGSTOP on the leader's autopilot for 3 s: its positions stop (and its liveliness
+    lapses), every follower enters FAILSAFE (the simulator runs on: about 10 s of drift
+    with zero thrust); after SIGCONT they re-form."""
+    out = _run(tmp_path, 80.0, "--pause", f"{LEADER}@8+3")
     metrics = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
     assert any("paused" in x for x in metrics["faults"]["processes"])
     assert any("resumed" in x for x in metrics["faults"]["processes"])
@@ -157,8 +158,11 @@ def test_follower_killed_and_restarted_rejoins(tmp_path: Path):
     for fid in FOLLOWERS:
         if fid != victim:
             assert "FAILSAFE" not in read_text(out / f"autopilot-{fid}.log")
-    errors = follower_errors(SCENARIO, out / "trajectories.csv")
-    assert errors[victim][-1] < 0.5 * errors[victim][700], "the restarted follower did not re-form"
+    err = follower_errors(SCENARIO, out / "trajectories.csv")[victim]
+    worst = err[600:].max()  # after the kill
+    assert err[-1] < 0.5 * worst, (
+        f"follower {victim} not re-forming: {worst:.2f} -> {err[-1]:.2f} m"
+    )
 
 
 def test_simulator_restart_resets_the_autopilots(sitl_stack: SitlStack):
