@@ -4,11 +4,11 @@ timeout, with real processes and real UDP sockets on 127.0.0.1 (no mocks)."""
 from __future__ import annotations
 
 import ast
-import re
 import json
 import math
 import os
 import random
+import re
 import select
 import socket
 import threading
