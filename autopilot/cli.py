@@ -8,6 +8,7 @@ import logging
 import os
 import signal
 import sys
+from pathlib import Path
 
 from autopilot.bus import ZENOH_PORT_BASE, BusConfig, FleetBus
 from autopilot.gains import gains_by_name
@@ -25,6 +26,7 @@ from vehicle_sim.cli_common import (
 )
 from vehicle_sim.errors import ConfigError
 from vehicle_sim.faults import LinkFaults
+from vehicle_sim.signing import read_key_file
 from vehicle_sim.sitl_protocol import AUTOPILOT_COMPONENT_ID, SIM_PORT_BASE, new_codec
 
 
@@ -61,6 +63,13 @@ def parser() -> argparse.ArgumentParser:
         "--gcs-address",
         default=f"{GCS_ADDRESS[0]}:{GCS_ADDRESS[1]}",
         help="where to send telemetry, HOST:PORT or 'none' (127.0.0.1:14550)",
+    )
+    p.add_argument(
+        "--signing-key",
+        type=Path,
+        metavar="FILE",
+        help="MAVLink 2 signing on the ground-station link with the key of FILE (a passphrase): "
+        "everything sent is signed, only correctly signed messages are taken",
     )
     p.add_argument(
         "--armed-at-start",
@@ -117,6 +126,7 @@ def _main(argv: list[str] | None) -> int:
         [endpoint(scenario.index[spec.leader])] if spec.leader is not None else []
     )
     gcs_address = None if args.gcs_address == "none" else _address(args.gcs_address)
+    signing_key = read_key_file(args.signing_key) if args.signing_key else None
     try:
         origin = GeoOrigin(args.origin_lat, args.origin_lon)
     except ValueError as exc:
@@ -126,6 +136,7 @@ def _main(argv: list[str] | None) -> int:
         args.gcs_port_base + index,
         gcs_address,
         new_codec(args.id, AUTOPILOT_COMPONENT_ID),
+        signing_key,
     )
     faults = LinkFaults.parse(args.zenoh_faults, args.fault_seed)
     bus = FleetBus(
@@ -152,14 +163,15 @@ def _main(argv: list[str] | None) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda s, _frame: signals.append(s))
     logging.getLogger("asv-autopilot").info(
-        "vessel %d (%s) up: simulator %s:%d, ground station link 127.0.0.1:%d (telemetry to %s), "
-        "zenoh listen %s",
+        "vessel %d (%s) up: simulator %s:%d, ground station link 127.0.0.1:%d (telemetry to %s, "
+        "%s), zenoh listen %s",
         args.id,
         f"follower of {spec.leader}" if spec.leader is not None else "leader",
         args.host,
         args.sim_port_base + index,
         ground.port,
         args.gcs_address,
+        "signed" if signing_key else "unsigned",
         listen,
     )
     try:

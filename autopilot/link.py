@@ -12,7 +12,9 @@ vessel's telemetry to the ground-station address (127.0.0.1:14550, the GCS
 convention) and to every address that sent it a valid MAVLink packet in the last
 PEER_EXPIRY_S seconds, so a GCS can also connect to the vessel's port
 (`mavproxy.py --master=udpout:127.0.0.1:14560`). What it receives goes to
-`autopilot.vehicle_interface`.
+`autopilot.vehicle_interface`. With a signing key (`vehicle_sim.signing`) it signs
+everything it sends and takes only correctly signed, new messages: anything else is
+counted by reason, logged once, never answered, and its sender is not a peer.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import socket
 import time
 
 from vehicle_sim.model import ActuatorLimits
+from vehicle_sim.signing import LinkSigning
 from vehicle_sim.sim_link import MAX_DATAGRAM, bind_udp
 from vehicle_sim.sitl_protocol import (
     AUTOPILOT_COMPONENT_ID,
@@ -91,12 +94,16 @@ class SimulatorLink:
         state = None
         while True:
             try:
-                data = self.sock.recv(2048)
+                data, addr = self.sock.recvfrom(MAX_DATAGRAM)
             except (TimeoutError, BlockingIOError):
                 return state
             except OSError as exc:
                 log.debug("receive failed: %s", exc)
                 return state
+            if addr != self.sim_address:
+                self.stats.received += 1
+                self._reject("datagram from an address that is not the simulator")
+                continue
             newest = self._decode(data)
             if newest is not None:
                 state = newest
@@ -132,11 +139,13 @@ class GroundLink:
         port: int,
         gcs_address: tuple[str, int] | None,
         codec: mavlink.MAVLink,
+        signing_key: bytes | None = None,
     ) -> None:
         self.sock = bind_udp(host, port, "the ground-station link")
         self.gcs_address = gcs_address
         self.codec = codec
-        self._parser = new_codec(codec.srcSystem, codec.srcComponent)
+        self.signing = LinkSigning(signing_key, codec) if signing_key is not None else None
+        self._parser = new_codec(codec.srcSystem, codec.srcComponent)  # no key: checks are ours
         self.peers: dict[tuple[str, int], float] = {}  # address -> monotonic s last heard
         self.stats = LinkStats()
 
@@ -153,6 +162,8 @@ class GroundLink:
 
     def receive(self) -> list[tuple[mavlink.MAVLink_message, tuple[str, int]]]:
         """Every valid MAVLink message queued on the socket (non-blocking), with its sender."""
+        if self.signing is not None:
+            self.signing.refresh()
         out = []
         while True:
             try:
@@ -169,6 +180,9 @@ class GroundLink:
             for msg in messages:
                 if msg is None or isinstance(msg, mavlink.MAVLink_bad_data):
                     self._reject("datagram that is not MAVLink")
+                    continue
+                if self.signing is not None and (refused := self.signing.check(msg)):
+                    self._reject(refused)
                     continue
                 self.peers[addr] = time.monotonic()
                 out.append((msg, addr))

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import codecs
+import contextlib
 import logging
 import os
 import select
@@ -21,7 +22,7 @@ import time
 import tty
 from pathlib import Path
 from types import TracebackType
-from typing import TextIO
+from typing import TYPE_CHECKING, TextIO
 
 from rich.console import Console, Group
 from rich.live import Live
@@ -36,6 +37,11 @@ from gcs.link import GCS_PORT, GcsLink
 from gcs.station import Station
 from vehicle_sim.cli_common import output_dir, positive_float, run_main, udp_address
 from vehicle_sim.errors import ConfigError
+from vehicle_sim.scenario import load_scenario
+from vehicle_sim.signing import read_key_file
+
+if TYPE_CHECKING:
+    from gcs.recording import TelemetryRecording
 
 log = logging.getLogger("asv-gcs")
 LOOP_S = 0.05  # the loop's period at most (a datagram or a keystroke wakes it earlier)
@@ -98,6 +104,22 @@ def parser() -> argparse.ArgumentParser:
         "--retry-s", type=positive_float, default=1.0, help="s to wait before a resend (1)"
     )
     p.add_argument("--tries", type=_positive_int, default=3, help="sends of a request (3)")
+    p.add_argument(
+        "--signing-key",
+        type=Path,
+        metavar="FILE",
+        help="MAVLink 2 signing with the key of FILE (a passphrase; see README, 'Signing'): "
+        "everything sent is signed, only correctly signed messages are taken",
+    )
+    p.add_argument(
+        "--rrd",
+        type=Path,
+        metavar="PATH",
+        help="record the followers' telemetry (NN outputs, errors, ϱ̂, commands set) into a "
+        "Rerun file; needs --scenario",
+    )
+    p.add_argument("--scenario", help="--rrd: the formation flown (a shipped name or a TOML file)")
+    p.add_argument("--recording-id", help="--rrd: the Rerun recording id (a new UUID)")
     return p
 
 
@@ -113,13 +135,40 @@ def _script(args: argparse.Namespace) -> list[Command]:
     return script
 
 
+def _recording(args: argparse.Namespace) -> TelemetryRecording | None:
+    """The recording --rrd asks for (rerun, ≈ 0.5 s to import, is imported only then)."""
+    if args.rrd is None:
+        return None
+    if args.scenario is None:
+        raise ConfigError("--rrd needs --scenario (the formation it records)")
+    from gcs.recording import TelemetryRecording
+
+    scenario = load_scenario(args.scenario)
+    output_dir(args.rrd.parent)
+    return TelemetryRecording(args.rrd, scenario, args.recording_id)
+
+
 def _main(argv: list[str] | None) -> int:
     args = parser().parse_args(argv)
     script = _script(args)
+    signing_key = read_key_file(args.signing_key) if args.signing_key else None
     output_dir(args.tlog.parent)
     host, port = args.listen
     signal.signal(signal.SIGTERM, signal.default_int_handler)
-    with GcsLink(host, port, args.tlog, args.retry_s, args.tries, args.connect) as link:
+    recording = _recording(args)
+    with (
+        recording or contextlib.nullcontext(),
+        GcsLink(
+            host,
+            port,
+            args.tlog,
+            args.retry_s,
+            args.tries,
+            args.connect,
+            signing_key,
+            on_message=recording.handle if recording else None,
+        ) as link,
+    ):
         print(f"READY {host}:{link.address[1]}", flush=True)
         station = Station(link, args.expect, script)
         try:

@@ -12,7 +12,10 @@ Every valid MAVLink packet received goes to the tlog (8-byte big-endian µs wall
 clock + the raw packet, MAVProxy's format: `mavlogdump.py` reads it), flushed at
 the end of every poll so that a killed ground station leaves a readable tlog.
 Datagrams that are not MAVLink, messages from a system that sent no HEARTBEAT and
-HEARTBEATs of other ground stations are counted in `stats` and logged once.
+HEARTBEATs of other ground stations are counted in `stats` and logged once. With a
+signing key (`vehicle_sim.signing`) everything sent is signed and only correctly
+signed, new messages are taken (and written to the tlog); the others are counted by
+reason and logged once, as ArduPilot and MAVProxy do.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ import math
 import select
 import struct
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -31,6 +34,7 @@ from autopilot.link import GCS_ADDRESS
 from autopilot.modes import Mode
 from gcs.fleet_view import ParamTable, VehicleView, changes, text_field, updated
 from vehicle_sim.errors import ConfigError
+from vehicle_sim.signing import LinkSigning
 from vehicle_sim.sim_link import MAX_DATAGRAM, bind_udp
 from vehicle_sim.sitl_protocol import (
     AUTOPILOT_COMPONENT_ID,
@@ -229,6 +233,8 @@ class GcsLink:
         retry_s: float = 1.0,
         tries: int = 3,
         connect: Sequence[Address] = (),
+        signing_key: bytes | None = None,
+        on_message: Callable[[mavlink.MAVLink_message], None] | None = None,
     ) -> None:
         self.sock = bind_udp(host, port, "the ground station")
         try:
@@ -239,8 +245,10 @@ class GcsLink:
         self.retry_s = retry_s
         self.tries = tries
         self.connect = tuple(connect)  # addresses greeted before they speak (udpout)
+        self.on_message = on_message  # every message of a known vehicle (gcs.recording)
         self.codec = new_codec(GCS_SYSTEM_ID, GCS_COMPONENT_ID)
-        self._parser = new_codec(GCS_SYSTEM_ID, GCS_COMPONENT_ID)
+        self.signing = LinkSigning(signing_key, self.codec) if signing_key is not None else None
+        self._parser = new_codec(GCS_SYSTEM_ID, GCS_COMPONENT_ID)  # no key: checks are ours
         self.vehicles: dict[int, VehicleView] = {}
         self.params: dict[int, ParamTable] = {}
         self.addresses: dict[int, Address] = {}  # where each vehicle's HEARTBEATs come from
@@ -322,6 +330,9 @@ class GcsLink:
             if msg is None or isinstance(msg, mavlink.MAVLink_bad_data):
                 self._reject("datagram that is not MAVLink")
                 continue
+            if self.signing is not None and (refused := self.signing.check(msg)):
+                self._reject(refused)
+                continue
             self._tlog.write(_TLOG_STAMP.pack(round(wall_s * 1e6)) + bytes(msg.get_msgbuf()))
             wrote = True
             self._handle(msg, addr, now)
@@ -343,6 +354,8 @@ class GcsLink:
         self.vehicles[sysid] = new
         for line in changes(old, new):
             log.info(line)
+        if self.on_message is not None:
+            self.on_message(msg)
         if kind == "PARAM_VALUE":
             self.params[sysid] = self.params.get(sysid, ParamTable()).with_value(msg)
         elif kind == "STATUSTEXT":
@@ -383,6 +396,8 @@ class GcsLink:
     # ---------------------------------------------------------------- sending
 
     def _send(self, addr: Address, msg: mavlink.MAVLink_message) -> None:
+        if self.signing is not None:
+            self.signing.refresh()
         try:
             self.sock.sendto(msg.pack(self.codec), addr)
         except OSError as exc:

@@ -9,7 +9,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import pytest
@@ -60,8 +60,14 @@ class GroundStation:
     def close(self) -> None:
         self.sock.close()
 
-    def send(self, vessel_id: int, msg: mavlink.MAVLink_message) -> None:
-        self.sock.sendto(msg.pack(self.codec), ("127.0.0.1", self.vessel_ports[vessel_id]))
+    def send(self, vessel_id: int, msg: mavlink.MAVLink_message) -> bytes:
+        """Pack `msg` with this station's codec and send it; the bytes sent."""
+        data = msg.pack(self.codec)
+        self.send_bytes(vessel_id, data)
+        return data
+
+    def send_bytes(self, vessel_id: int, data: bytes) -> None:
+        self.sock.sendto(data, ("127.0.0.1", self.vessel_ports[vessel_id]))
 
     def wait_for(
         self, match: Callable[[mavlink.MAVLink_message], bool], timeout_s: float = 10.0
@@ -104,6 +110,10 @@ class GroundStation:
         p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
         sysid = vessel_id if target is None else target
         self.send(vessel_id, self.codec.command_long_encode(sysid, 1, command, 0, *p))
+        return self.wait_ack(vessel_id, command)
+
+    def wait_ack(self, vessel_id: int, command: int) -> int | None:
+        """The MAV_RESULT of the next COMMAND_ACK of `command`, or None within 2 s."""
         ack = self.wait_for(
             lambda m: (
                 m.get_type() == "COMMAND_ACK"
@@ -122,6 +132,10 @@ class GroundStation:
                 vessel_id, 1, name.encode(), value, mavlink.MAV_PARAM_TYPE_REAL32
             ),
         )
+        return self.wait_param(vessel_id, name)
+
+    def wait_param(self, vessel_id: int, name: str) -> float | None:
+        """The value of the next PARAM_VALUE of `name`, or None within 2 s."""
         reply = self.wait_for(
             lambda m: (
                 m.get_type() == "PARAM_VALUE"
@@ -141,9 +155,11 @@ class GroundStation:
         )
 
 
-def start_pair(tmp_path: Path, stack: SitlStack, armed: tuple[int, ...] = ()) -> GroundStation:
+def start_pair(
+    tmp_path: Path, stack: SitlStack, armed: tuple[int, ...] = (), extra: Sequence[str] = ()
+) -> GroundStation:
     """A leader and a follower (disarmed unless in `armed`), real time × 4, telemetry to the
-    test's ground-station socket."""
+    test's ground-station socket; `extra`: more options of both autopilots."""
     scenario = tmp_path / "pair.toml"
     scenario.write_text(SCENARIO_TOML, encoding="utf-8")
     stack.scenario = str(scenario)
@@ -156,7 +172,7 @@ def start_pair(tmp_path: Path, stack: SitlStack, armed: tuple[int, ...] = ()) ->
         if vid not in armed:
             args.remove("--armed-at-start")
         args[args.index("--gcs-address") + 1] = f"127.0.0.1:{ports.gcs}"
-        stack.start(f"autopilot-{vid}", "autopilot.cli", [*args, "--realtime"])
+        stack.start(f"autopilot-{vid}", "autopilot.cli", [*args, "--realtime", *extra])
     return gcs
 
 

@@ -3,8 +3,9 @@ shut everything down (end of run or Ctrl-C: no orphan process, no port left boun
 
 Every child is `python -m <module>` of this installation, so the launcher needs
 nothing on PATH. Its run directory gets each process's log, the simulator's
-trajectories.csv and sim_status.json, and the metrics.json of `asv-run` plus
-`real_time_factor`.
+trajectories.csv and sim_status.json, the metrics.json of `asv-run` plus
+`real_time_factor`, and formation.rrd, merged at the end (Ctrl-C included) from the
+simulator's and the ground station's recordings of the run.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import subprocess
 import sys
 import threading
 import time
+import uuid
 from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
@@ -36,13 +38,16 @@ from vehicle_sim.cli_common import (
 )
 from vehicle_sim.errors import ConfigError
 from vehicle_sim.faults import LinkFaults, ProcessAction, ProcessFault
+from vehicle_sim.rerun_cli import RRD_NAME, merge_recordings
 from vehicle_sim.run_output import fleet_metrics, read_trajectories_csv, write_metrics_json
 from vehicle_sim.scenario import (
     Scenario,
 )
+from vehicle_sim.signing import generate_key_file, read_key_file
 from vehicle_sim.sitl_protocol import SIM_PORT_BASE
 
 READY_TIMEOUT_S = 30.0
+RRD_PARTS = ("sim.rrd", "gcs.rrd")  # the simulator's and the ground station's, merged
 
 
 def parser() -> argparse.ArgumentParser:
@@ -81,6 +86,20 @@ def parser() -> argparse.ArgumentParser:
         "headless, recording DIR/gcs.tlog); quitting it ends the run",
     )
     p.add_argument("--autopilot-timeout", type=positive_float, default=1.0)
+    keys = p.add_mutually_exclusive_group()
+    keys.add_argument(
+        "--signing-key",
+        type=Path,
+        metavar="FILE",
+        help="MAVLink 2 signing on every ground-station link with the key of FILE, a "
+        "passphrase (see README, 'Signing'): the ground station and every autopilot use it",
+    )
+    keys.add_argument(
+        "--generate-key",
+        type=Path,
+        metavar="FILE",
+        help="write a new random key to FILE (mode 0600; never overwrites) and sign with it",
+    )
     faults = p.add_argument_group("faults (see README, 'Faults')")
     faults.add_argument(
         "--link-faults",
@@ -109,6 +128,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument(
         "--spawn", action="store_true", help="open a Rerun viewer (127.0.0.1) showing the run live"
+    )
+    p.add_argument(
+        "--recording-id",
+        default=str(uuid.uuid4()),
+        help=f"Rerun recording id of the simulator's and the ground station's {RRD_NAME} parts "
+        "(a new UUID)",
     )
     return p
 
@@ -251,7 +276,7 @@ def _wait_ready(stack: Stack, name: str, proc: subprocess.Popen[str]) -> None:
 
 
 def _start_gcs(
-    args: argparse.Namespace, scenario: Scenario, out: Path, stack: Stack
+    args: argparse.Namespace, scenario: Scenario, out: Path, stack: Stack, signing: list[str]
 ) -> subprocess.Popen[str]:
     """The ground station, listening before any vessel exists: it records DIR/gcs.tlog and
     arms every vessel in its boot mode once all are seen; headless unless --gcs."""
@@ -263,6 +288,13 @@ def _start_gcs(
         "--start",
         "--expect",
         str(len(scenario.vessels)),
+        *signing,
+        "--rrd",
+        str(out / RRD_PARTS[1]),
+        "--scenario",
+        args.scenario,
+        "--recording-id",
+        args.recording_id,
     ]
     if args.gcs:
         return stack.start("gcs", "gcs.cli", gcs_args, terminal=True)
@@ -284,11 +316,35 @@ def _main(argv: list[str] | None) -> int:
             raise ConfigError(f"--{f.action.value}: no vessel {f.vessel_id} in {scenario.name}")
     out = output_dir(args.out or Path("runs") / f"sitl-{scenario.name}").resolve()
     common = ["--scenario", args.scenario, "--dt", str(args.dt)]
+    signing = _signing_options(args)
     stack = Stack(out)
     try:
-        return _run(args, scenario, out, common, stack, process_faults)
+        return _run(args, scenario, out, common, stack, process_faults, signing)
     finally:
         stack.stop()
+        _merge_recordings(out)
+
+
+def _merge_recordings(out: Path) -> None:
+    """DIR/formation.rrd from the parts the processes wrote (also after Ctrl-C or a failed
+    child: whatever exists); a failed merge keeps the parts and says so."""
+    result = merge_recordings([out / name for name in RRD_PARTS], out / RRD_NAME)
+    if result.ok:
+        print(f"  recording: {result.text}")
+    else:
+        print(f"asv-sitl: warning: {result.text}", file=sys.stderr)
+
+
+def _signing_options(args: argparse.Namespace) -> list[str]:
+    """--signing-key FILE for the ground station and the autopilots (the key file made
+    by --generate-key, or checked here: a bad one stops the run before it starts)."""
+    if args.generate_key:
+        generate_key_file(args.generate_key)
+    path = args.generate_key or args.signing_key
+    if path is None:
+        return []
+    read_key_file(path)
+    return ["--signing-key", str(path.resolve())]
 
 
 def _run(
@@ -298,8 +354,9 @@ def _run(
     common: list[str],
     stack: Stack,
     process_faults: list[ProcessFault],
+    signing: list[str],
 ) -> int:
-    gcs = _start_gcs(args, scenario, out, stack)
+    gcs = _start_gcs(args, scenario, out, stack, signing)
     clock = ["--realtime", "--speed", str(args.speed)] if args.realtime else []
     sim = stack.start(
         "sim",
@@ -315,6 +372,10 @@ def _run(
             "--out",
             str(out),
             "--wait-armed",  # step 0 once the ground station armed every vessel
+            "--rrd",
+            str(out / RRD_PARTS[0]),
+            "--recording-id",
+            args.recording_id,
             "--link-faults",
             args.link_faults,
             "--fault-seed",
@@ -359,6 +420,7 @@ def _run(
             *zenoh_faults,
             *controller,
             *rt,
+            *signing,
         ]
         for v in scenario.vessels
     }
