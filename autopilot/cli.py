@@ -184,7 +184,7 @@ def _main(argv: list[str] | None) -> int:
             "vessel %d down after %d steps: %d resets, %d failsafes, %d stale measurements, "
             "%d repeated and %d late states, "
             "%d ground-station failsafes; simulator link rejected %s; ground link ignored %s; "
-            "requests refused %s",
+            "requests refused %s; measurement faults injected %s",
             args.id,
             autopilot.steps,
             autopilot.resets,
@@ -196,6 +196,7 @@ def _main(argv: list[str] | None) -> int:
             link.stats.rejected,
             ground.stats.rejected,
             autopilot.refused,
+            dict(bus.faults.counts) if bus.faults is not None else {},
         )
     return 0
 

@@ -4,6 +4,7 @@ Zenoh on 127.0.0.1."""
 
 from __future__ import annotations
 
+import ast
 import json
 import os
 import re
@@ -115,6 +116,32 @@ def test_lossy_links_in_real_time_still_converge(tmp_path: Path, record_property
     assert all(injected[str(fid)]["to_autopilot"].get("lost", 0) > 0 for fid in FOLLOWERS)
     for fid in FOLLOWERS:
         assert lossy[fid] < clean[fid] + 0.15, f"follower {fid}: {lossy[fid]:.3f} m"
+
+
+def test_lossy_measurements_still_converge(tmp_path: Path):
+    """Loss, duplicates and reordering of the leader's Zenoh samples (in real time: in
+    lockstep every lost sample would cost the follower its wait for it): the followers use
+    their newest sample (counted as stale) and the formation converges, no failsafe."""
+    out = _run(
+        tmp_path,
+        30.0,
+        "--realtime",
+        "--speed",
+        "2",
+        "--zenoh-faults",
+        "loss=0.2,duplicate=0.05,reorder=0.05",
+        "--fault-seed",
+        "2",
+    )
+    for fid in FOLLOWERS:
+        log = read_text(out / f"autopilot-{fid}.log")
+        injected = re.search(r"measurement faults injected (\{.*\})", log)
+        assert injected, log[-500:]
+        counts = ast.literal_eval(injected.group(1))
+        assert counts.get("lost", 0) > 100 and counts.get("reordered", 0) > 0, counts
+        assert "FAILSAFE" not in log
+    for fid, err in follower_errors(SCENARIO, out / "trajectories.csv").items():
+        assert err[-1] < err[0] / 2, f"follower {fid}: {err[0]:.3f} -> {err[-1]:.3f} m"
 
 
 def test_leader_paused_failsafe_then_formation_reforms(tmp_path: Path):

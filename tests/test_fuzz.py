@@ -322,12 +322,13 @@ class CleanGroundStation:
 
 def _final_counts(text: str) -> dict[str, dict[str, int]]:
     """The autopilot's last log line: 'simulator link rejected {..}; ground link ignored
-    {..}; requests refused {..}' as dicts."""
+    {..}; requests refused {..}; measurement faults injected {..}' as dicts."""
     lines = [ln for ln in text.splitlines() if "simulator link rejected " in ln]
     assert lines, "no final counts line in the autopilot's log"
     rest = lines[-1].split("simulator link rejected ", 1)[1]
     sim_part, rest = rest.split("; ground link ignored ", 1)
-    ground_part, refused_part = rest.split("; requests refused ", 1)
+    ground_part, rest = rest.split("; requests refused ", 1)
+    refused_part = rest.split("; measurement faults injected ", 1)[0]
     return {
         "simulator link rejected": ast.literal_eval(sim_part),
         "ground link ignored": ast.literal_eval(ground_part),
