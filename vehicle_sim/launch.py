@@ -485,6 +485,7 @@ def _run(
 
 
 def main(argv: list[str] | None = None) -> int:
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # as Ctrl-C: children stopped
     return run_main("asv-sitl", lambda: _main(argv))
 
 
