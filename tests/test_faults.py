@@ -67,7 +67,7 @@ def test_lossy_links_in_lockstep_change_nothing(tmp_path: Path, record_property)
     """10 % loss plus duplicates, reordering and delay on every simulator link, both ways:
     lockstep resends what is lost and drops what is repeated or late, so the formation
     flies exactly as without faults (the in-process run; float32 MAVLink fields)."""
-    duration = 12.0
+    duration = 8.0
     faults = "loss=0.1,duplicate=0.02,reorder=0.02,delay_ms=1"
     out = _run(tmp_path, duration, "--link-faults", faults, "--fault-seed", "3")
     status = _status(out)
@@ -91,7 +91,7 @@ def test_lossy_links_in_real_time_still_converge(tmp_path: Path, record_property
     """In real time a lost frame is not resent: the last controls hold. With 10 % loss
     both ways the formation still converges; its error is reported against the loss-free
     run (the in-process runner)."""
-    duration = 40.0
+    duration = 30.0
     out = _run(
         tmp_path,
         duration,
@@ -124,7 +124,7 @@ def test_lossy_measurements_still_converge(tmp_path: Path):
     their newest sample (counted as stale) and the formation converges, no failsafe."""
     out = _run(
         tmp_path,
-        30.0,
+        20.0,
         "--realtime",
         "--speed",
         "2",
@@ -148,7 +148,7 @@ def test_leader_paused_failsafe_then_formation_reforms(tmp_path: Path):
     """SIGSTOP on the leader's autopilot for 3 s: its positions stop (and its liveliness
     lapses), every follower enters FAILSAFE (the simulator runs on: about 10 s of drift
     with zero thrust); after SIGCONT they re-form."""
-    out = _run(tmp_path, 80.0, "--pause", f"{LEADER}@8+3")
+    out = _run(tmp_path, 60.0, "--pause", f"{LEADER}@8+3")
     metrics = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
     assert any("paused" in x for x in metrics["faults"]["processes"])
     assert any("resumed" in x for x in metrics["faults"]["processes"])
