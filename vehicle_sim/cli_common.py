@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import argparse
 import math
+import signal
 import sys
+import threading
 from collections.abc import Callable
 from pathlib import Path
 
@@ -73,7 +75,12 @@ def output_dir(path: Path) -> Path:
 
 
 def run_main(prog: str, main: Callable[[], int]) -> int:
-    """Run `main`, turning user errors into one line and exit code 2."""
+    """Run `main`, turning user errors into one line and exit code 2.
+
+    Ctrl-C (SIGINT) interrupts it even when it was started with SIGINT ignored (a
+    background job of a non-interactive shell inherits SIG_IGN, and Python keeps it)."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         return main()
     except ConfigError as exc:
