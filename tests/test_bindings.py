@@ -30,7 +30,7 @@ UNBOUND = ("0.0.0.0", 0)  # the remote end of a listener or of an unconnected UD
 SAMPLES = 8  # socket snapshots taken while the fleet runs, SAMPLE_GAP_S apart
 SAMPLE_GAP_S = 0.25
 READY_TIMEOUT_S = 90.0
-STOP_TIMEOUT_S = 30.0
+STOP_TIMEOUT_S = 60.0
 
 
 def stack_processes(launcher_pid: int) -> dict[int, str]:

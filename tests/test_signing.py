@@ -237,8 +237,7 @@ def _ignored(log: Path) -> dict[str, int]:
 def _state_after(gcs: GroundStation, vessel_id: int) -> mavlink.MAVLink_message:
     """The vessel's last HEARTBEAT before it answers a (signed) parameter read sent now:
     it handles datagrams in order, so whatever an earlier packet did is in it."""
-    gcs.send(vessel_id, gcs.codec.param_request_read_encode(vessel_id, 1, b"SYSID_THISMAV", -1))
-    assert gcs.wait_param(vessel_id, "SYSID_THISMAV") == vessel_id
+    assert gcs.read_param(vessel_id, "SYSID_THISMAV") == vessel_id
     return gcs.latest[(vessel_id, "HEARTBEAT")]
 
 
@@ -295,8 +294,7 @@ def test_only_signed_new_commands_are_taken_and_telemetry_is_signed(
         name = "GCS_FS_TIMEOUT"  # 5 s; no ground-station HEARTBEAT here: no failsafe
 
         def timeout_s() -> float | None:
-            gcs.send(LEADER, gcs.codec.param_request_read_encode(LEADER, 1, name.encode(), -1))
-            return gcs.wait_param(LEADER, name)
+            return gcs.read_param(LEADER, name)
 
         for attacker in (unsigned, wrong):
             assert attacker.set_param(LEADER, name, 30.0) is None

@@ -146,6 +146,16 @@ class GroundStation:
         )
         return None if reply is None else reply.param_value
 
+    def read_param(self, vessel_id: int, name: str, tries: int = 3) -> float | None:
+        """PARAM_REQUEST_READ by name, sent again when unanswered (as ground stations do)."""
+        for _ in range(tries):
+            self.send(
+                vessel_id, self.codec.param_request_read_encode(vessel_id, 1, name.encode(), -1)
+            )
+            if (value := self.wait_param(vessel_id, name)) is not None:
+                return value
+        return None
+
     def heartbeat(self, vessel_id: int) -> None:
         self.send(
             vessel_id,
