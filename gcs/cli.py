@@ -35,7 +35,7 @@ from gcs.commands import HELP, Command, CommandError, Start, parse
 from gcs.fleet_view import COLUMNS
 from gcs.link import GCS_PORT, GcsLink
 from gcs.station import Station
-from vehicle_sim.cli_common import output_dir, positive_float, run_main, udp_address
+from vehicle_sim.cli_common import output_dir, positive_float, positive_int, run_main, udp_address
 from vehicle_sim.errors import ConfigError
 from vehicle_sim.scenario import load_scenario
 from vehicle_sim.signing import read_key_file
@@ -47,16 +47,6 @@ log = logging.getLogger("asv-gcs")
 LOOP_S = 0.05  # the loop's period at most (a datagram or a keystroke wakes it earlier)
 DRAW_PERIOD_S = 0.25
 _LOG_FORMAT = "%(asctime)s %(name)s: %(message)s"
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
 
 
 def parser() -> argparse.ArgumentParser:
@@ -86,7 +76,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--headless", action="store_true", help="no table, no prompt: record only")
     p.add_argument(
         "--expect",
-        type=_positive_int,
+        type=positive_int,
         metavar="N",
         help="vehicles to wait for before running 'all', start and stop in the script (1)",
     )
@@ -103,7 +93,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--retry-s", type=positive_float, default=1.0, help="s to wait before a resend (1)"
     )
-    p.add_argument("--tries", type=_positive_int, default=3, help="sends of a request (3)")
+    p.add_argument("--tries", type=positive_int, default=3, help="sends of a request (3)")
     p.add_argument(
         "--signing-key",
         type=Path,

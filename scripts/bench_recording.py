@@ -34,7 +34,7 @@ import numpy as np
 
 from autopilot.gains import gains_by_name
 from vehicle_sim.inprocess import RunRecord, run
-from vehicle_sim.recording import RRD_NAME, FormationRecorder
+from vehicle_sim.recording import RRD_NAME, FormationRecorder, log_run
 from vehicle_sim.scenario import Scenario, load_scenario
 
 SCENARIO = "paper-line"
@@ -45,15 +45,7 @@ def record_whole(scenario: Scenario, record: RunRecord, path: Path) -> float:
     """asv-run's recording of a finished run; the recorder's wall time (init included)."""
     start = time.perf_counter()
     with FormationRecorder(path, scenario, str(uuid.uuid4())) as recorder:
-        recorder.log_plant(record.t_s, record.states, record.tau)
-        recorder.log_followers(
-            record.t_s,
-            record.s,
-            record.s_d,
-            record.nn_output,
-            record.f_true,
-            follower_ids=record.follower_ids,
-        )
+        log_run(recorder, record)
     return time.perf_counter() - start
 
 

@@ -369,17 +369,6 @@ def summary_lines(result: BatchResult) -> list[str]:
     return lines
 
 
-def run_count(text: str) -> int:
-    """argparse type of --batch: a whole number of runs >= 1."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"a batch needs at least one run, got {value}")
-    return value
-
-
 def main(
     args: argparse.Namespace, scenario: Scenario, gains: FormationGains, noise: MeasurementNoise
 ) -> int:

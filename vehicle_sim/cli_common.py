@@ -38,6 +38,17 @@ def non_negative_float(text: str) -> float:
     return _non_negative(text, allow_zero=True)
 
 
+def positive_int(text: str) -> int:
+    """A whole number >= 1 (a count)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
 def port_number(text: str) -> int:
     try:
         value = int(text)

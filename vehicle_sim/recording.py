@@ -55,6 +55,7 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
+from typing import TYPE_CHECKING
 
 import numpy as np
 import rerun as rr
@@ -65,6 +66,9 @@ from vehicle_sim.errors import ConfigError
 from vehicle_sim.model import FloatArray
 from vehicle_sim.rerun_cli import RRD_NAME, rerun_executable
 from vehicle_sim.scenario import Scenario
+
+if TYPE_CHECKING:
+    from vehicle_sim.inprocess import RunRecord
 
 log = logging.getLogger("asv-recording")
 
@@ -641,4 +645,17 @@ def recorder_from_args(
         scenario,
         args.recording_id or str(uuid.uuid4()),
         spawn=args.spawn,
+    )
+
+
+def log_run(recorder: FormationRecorder, record: RunRecord) -> None:
+    """Everything a finished in-process run (asv-run) knows: the plant and the followers."""
+    recorder.log_plant(record.t_s, record.states, record.tau)
+    recorder.log_followers(
+        record.t_s,
+        record.s,
+        record.s_d,
+        record.nn_output,
+        record.f_true,
+        follower_ids=record.follower_ids,
     )

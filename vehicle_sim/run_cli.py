@@ -16,12 +16,13 @@ from vehicle_sim.cli_common import (
     add_scenario_options,
     non_negative_float,
     output_dir,
+    positive_int,
     run_main,
     scenario_from_args,
 )
 from vehicle_sim.errors import ConfigError
 from vehicle_sim.inprocess import MeasurementNoise, RunRecord, run
-from vehicle_sim.recording import add_recording_options, recorder_from_args
+from vehicle_sim.recording import add_recording_options, log_run, recorder_from_args
 from vehicle_sim.run_output import fleet_metrics, write_metrics_json, write_trajectories_csv
 
 
@@ -48,7 +49,7 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--batch",
-        type=batch.run_count,
+        type=positive_int,
         metavar="N",
         help="run N variants of the scenario as one vectorised batch (README, 'Batch runs')",
     )
@@ -72,15 +73,7 @@ def _record(args: argparse.Namespace, record: RunRecord, out: Path) -> None:
     if recorder is None:
         return
     with recorder:
-        recorder.log_plant(record.t_s, record.states, record.tau)
-        recorder.log_followers(
-            record.t_s,
-            record.s,
-            record.s_d,
-            record.nn_output,
-            record.f_true,
-            follower_ids=record.follower_ids,
-        )
+        log_run(recorder, record)
 
 
 def _main(argv: list[str] | None) -> int:
