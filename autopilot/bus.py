@@ -11,6 +11,10 @@ HELLO_TIME_USEC), and a follower announces itself to the simulator only once one
 of its leader's samples came through: Zenoh propagates declarations
 asynchronously, and a sample published before the route exists is lost.
 
+A follower whose leader is alive (its token is there) but sends no position for
+RESUBSCRIBE_S declares its subscriber again (counted in `resubscriptions`): Zenoh was
+seen to leave one follower without positions after its leader came back from a freeze.
+
 With `faults` set, the leader's samples go through a seeded
 `vehicle_sim.faults.FaultInjector` as they arrive (loss, duplication, reordering,
 delay of the measurements). In lockstep a lost sample of step k − 1 makes the
@@ -30,6 +34,7 @@ import contextlib
 import json
 import logging
 import math
+import os
 import struct
 import time
 from collections import OrderedDict
@@ -46,6 +51,10 @@ ZENOH_PORT_BASE = 7447
 POSITION = struct.Struct("<Qdd")
 HISTORY = 512  # leader samples kept, by time_usec
 HELLO_TIME_USEC = 2**64 - 1  # time stamp of the samples sent before the first step
+# Leader alive (token) but none of its positions for this long: declare the subscriber
+# again. Seen with Zenoh 1.10.2: after a leader frozen beyond the lease (SIGSTOP 3 s),
+# its token came back to every follower but one follower never got a position again.
+RESUBSCRIBE_S = 1.0
 
 
 def position_key(vessel_id: int) -> str:
@@ -64,6 +73,7 @@ class BusConfig:
     lease_ms: int = 1000  # how soon a frozen peer is declared gone
     low_latency: bool = True  # Zenoh's low-latency transport: no batching, no QoS lanes
     faults: LinkFaults | None = None  # injected on the leader's samples as they arrive
+    spin_s: float = 0.0  # lockstep waits for a sample poll this long before sleeping
 
 
 @dataclass(frozen=True)
@@ -110,6 +120,7 @@ class FleetBus:
     def __init__(self, vessel_id: int, leader_id: int | None, cfg: BusConfig) -> None:
         self.vessel_id = vessel_id
         self.leader_id = leader_id
+        self.spin_s = cfg.spin_s
         self.rejected = 0
         self._samples: OrderedDict[int, LeaderSample] = OrderedDict()
         self._latest: LeaderSample | None = None
@@ -123,15 +134,26 @@ class FleetBus:
         self.session = open_session(cfg)
         self._publisher = self.session.declare_publisher(position_key(vessel_id))
         self._token = self.session.liveliness().declare_token(alive_key(vessel_id))
-        self._positions = None
+        self._positions: zenoh.Subscriber | None = None
         self._alive = None
+        self.resubscriptions = 0
+        self._heard_s = self._subscribed_s = self._alive_since_s = time.monotonic()
         if leader_id is not None:
-            self._positions = self.session.declare_subscriber(
-                position_key(leader_id), zenoh.handlers.RingChannel(HISTORY)
-            )
+            self._subscribe_positions()
             self._alive = self.session.liveliness().declare_subscriber(
                 alive_key(leader_id), zenoh.handlers.RingChannel(64), history=True
             )
+
+    def _subscribe_positions(self) -> None:
+        """(Re)declare the subscriber of the leader's positions."""
+        assert self.leader_id is not None
+        if self._positions is not None:
+            with contextlib.suppress(zenoh.ZError):
+                self._positions.undeclare()
+        self._positions = self.session.declare_subscriber(
+            position_key(self.leader_id), zenoh.handlers.RingChannel(HISTORY)
+        )
+        self._subscribed_s = time.monotonic()
 
     def _drain(self) -> None:
         if self._alive is not None:
@@ -139,11 +161,13 @@ class FleetBus:
                 alive = event.kind == zenoh.SampleKind.PUT
                 if alive != self._leader_alive:
                     log.info("leader %s %s", self.leader_id, "alive" if alive else "gone")
+                    self._alive_since_s = time.monotonic()
                 self._leader_alive = alive
                 if not alive:
                     self._samples.clear()
         if self._positions is not None:
             while (sample := self._positions.try_recv()) is not None:
+                self._heard_s = time.monotonic()
                 data = sample.payload.to_bytes()
                 if self.faults is None:
                     self._on_position(data)
@@ -153,6 +177,17 @@ class FleetBus:
         if self.faults is not None:
             for d in self.faults.due(time.monotonic()):
                 self._on_position(d)
+        if self._leader_alive and self._positions is not None:
+            now = time.monotonic()
+            if now - max(self._heard_s, self._subscribed_s, self._alive_since_s) > RESUBSCRIBE_S:
+                log.log(
+                    logging.INFO if self.resubscriptions else logging.WARNING,
+                    "leader %s alive but no position for %.1f s: subscribing again",
+                    self.leader_id,
+                    RESUBSCRIBE_S,
+                )
+                self.resubscriptions += 1
+                self._subscribe_positions()
 
     def _on_position(self, data: bytes) -> None:
         if len(data) != POSITION.size:
@@ -188,7 +223,9 @@ class FleetBus:
 
     def leader_sample(self, time_usec: int, wait_s: float) -> LeaderSample | None:
         """The leader's position at exactly `time_usec`, waiting up to wait_s while it is alive."""
-        deadline = time.monotonic() + wait_s
+        now = time.monotonic()
+        deadline = now + wait_s
+        spin_until = now + min(self.spin_s, wait_s)  # see vehicle_sim.spin_wait
         pause, longest = self.POLL_S
         while True:
             self._drain()
@@ -197,10 +234,13 @@ class FleetBus:
                 return s
             newest = self._latest
             passed = newest is not None and time_usec < newest.time_usec != HELLO_TIME_USEC
-            if passed or not self._leader_alive or time.monotonic() >= deadline:
+            if passed or not self._leader_alive or (now := time.monotonic()) >= deadline:
                 return None  # (a later step arrived: this one never will)
-            time.sleep(pause)
-            pause = min(2.0 * pause, longest)
+            if now < spin_until:
+                os.sched_yield()
+            else:
+                time.sleep(pause)
+                pause = min(2.0 * pause, longest)
 
     def publish_position(self, time_usec: int, north_m: float, east_m: float) -> None:
         self._publisher.put(POSITION.pack(time_usec, north_m, east_m))

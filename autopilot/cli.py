@@ -17,6 +17,7 @@ from autopilot.vehicle_interface import GeoOrigin
 from autopilot.vessel import AutopilotConfig, VesselAutopilot
 from vehicle_sim.cli_common import (
     add_scenario_options,
+    add_spin_option,
     finite_float,
     port_number,
     positive_float,
@@ -37,6 +38,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1", help="simulator address (127.0.0.1)")
     p.add_argument("--sim-port-base", type=port_number, default=SIM_PORT_BASE)
     p.add_argument("--realtime", action="store_true", help="simulator in real-time mode")
+    add_spin_option(p)
     p.add_argument(
         "--leader-timeout", type=positive_float, default=1.0, help="failsafe after s (1)"
     )
@@ -139,13 +141,14 @@ def _main(argv: list[str] | None) -> int:
         signing_key,
     )
     faults = LinkFaults.parse(args.zenoh_faults, args.fault_seed)
+    spin_s = 0.0 if args.realtime else args.spin_ms / 1000.0
     bus = FleetBus(
         args.id,
         spec.leader,
-        BusConfig(args.zenoh_mode, tuple(listen), tuple(connect), faults=faults),
+        BusConfig(args.zenoh_mode, tuple(listen), tuple(connect), faults=faults, spin_s=spin_s),
     )
     link = SimulatorLink(
-        args.host, args.sim_port_base + index, args.id, scenario.limits, not args.realtime
+        args.host, args.sim_port_base + index, args.id, scenario.limits, not args.realtime, spin_s
     )
     config = AutopilotConfig(
         dt_s=args.dt,
@@ -184,7 +187,7 @@ def _main(argv: list[str] | None) -> int:
             "vessel %d down after %d steps: %d resets, %d failsafes, %d stale measurements, "
             "%d repeated and %d late states, "
             "%d ground-station failsafes; simulator link rejected %s; ground link ignored %s; "
-            "requests refused %s; measurement faults injected %s",
+            "requests refused %s; measurement faults injected %s; %d Zenoh resubscriptions",
             args.id,
             autopilot.steps,
             autopilot.resets,
@@ -197,6 +200,7 @@ def _main(argv: list[str] | None) -> int:
             ground.stats.rejected,
             autopilot.refused,
             dict(bus.faults.counts) if bus.faults is not None else {},
+            bus.resubscriptions,
         )
     return 0
 

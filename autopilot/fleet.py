@@ -30,6 +30,8 @@ from vehicle_sim.errors import ConfigError
 from vehicle_sim.model import FloatArray
 from vehicle_sim.scenario import ControllerKind, Scenario, VesselSpec
 
+_NO_NOISE = np.zeros((0, 2))  # s_noise when there is none (empty: never written)
+
 
 @dataclass(frozen=True)
 class FleetStep:
@@ -207,6 +209,8 @@ class FleetControl:
         states = self.leader_states
         if not states:
             return self.leader_autopilot.initial_state()
+        if len(states) == 1:  # an autopilot's own leader: nothing to stack
+            return states[0]
         columns = zip(*(st.as_tuple() for st in states), strict=True)
         return LeaderState(*(np.concatenate(x) for x in columns))
 
@@ -226,7 +230,7 @@ class FleetControl:
         s = measure(
             np.ascontiguousarray(own[self.follower_rows, :2]),
             np.ascontiguousarray(leader_ne, dtype=float).reshape(-1, 2),
-            np.zeros((0, 2)) if s_noise is None else np.ascontiguousarray(s_noise, dtype=float),
+            _NO_NOISE if s_noise is None else np.ascontiguousarray(s_noise, dtype=float),
         )
         self.start(own, s)
         assert self.formation_state is not None
@@ -245,9 +249,13 @@ class FleetControl:
                 self._leader_state(), l_own[:, :2], l_own[:, 2], l_own[:, 3:], dt_s
             )
             tau[self.leader_rows] = lo.tau
-            rows = [slice(k, k + 1) for k in range(len(self.leaders))]
-            self.leader_states = [LeaderState(*(x[r] for x in state.as_tuple())) for r in rows]
-            self.last_leader_outputs = [
-                LeaderOutput(lo.tau[r], lo.heading_ref_rad[r], lo.cross_track_m[r]) for r in rows
-            ]
+            if len(self.leaders) == 1:
+                self.leader_states, self.last_leader_outputs = [state], [lo]
+            else:
+                rows = [slice(k, k + 1) for k in range(len(self.leaders))]
+                self.leader_states = [LeaderState(*(x[r] for x in state.as_tuple())) for r in rows]
+                self.last_leader_outputs = [
+                    LeaderOutput(lo.tau[r], lo.heading_ref_rad[r], lo.cross_track_m[r])
+                    for r in rows
+                ]
         return FleetStep(tau=tau, followers=out, s=s, s_d=s_d)

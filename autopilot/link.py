@@ -41,6 +41,7 @@ from vehicle_sim.sitl_protocol import (
     new_codec,
     parse_datagram,
 )
+from vehicle_sim.spin_wait import SpinPoller
 
 log = logging.getLogger("asv-autopilot.link")
 GCS_PORT_BASE = 14560  # vessel at index i of the scenario: GCS_PORT_BASE + i
@@ -50,7 +51,13 @@ PEER_EXPIRY_S = 10.0
 
 class SimulatorLink:
     def __init__(
-        self, host: str, sim_port: int, vessel_id: int, limits: ActuatorLimits, lockstep: bool
+        self,
+        host: str,
+        sim_port: int,
+        vessel_id: int,
+        limits: ActuatorLimits,
+        lockstep: bool,
+        spin_s: float = 0.0,
     ) -> None:
         self.sim_address = (host, sim_port)
         self.limits = limits
@@ -60,6 +67,8 @@ class SimulatorLink:
         self.stats = LinkStats()
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((host, 0))
+        self.sock.setblocking(False)
+        self._poller = SpinPoller([self.sock], spin_s)  # see vehicle_sim.spin_wait
 
     def close(self) -> None:
         self.sock.close()
@@ -90,13 +99,14 @@ class SimulatorLink:
         they are stale, in lockstep the simulator has stopped waiting for them. It
         answers the newest one, as a real autopilot drops stale frames.
         """
-        self.sock.settimeout(timeout_s)
         state = None
         while True:
             try:
                 data, addr = self.sock.recvfrom(MAX_DATAGRAM)
-            except (TimeoutError, BlockingIOError):
-                return state
+            except BlockingIOError:
+                if state is not None or not self._poller.wait(timeout_s):
+                    return state
+                continue
             except OSError as exc:
                 log.debug("receive failed: %s", exc)
                 return state
@@ -107,7 +117,8 @@ class SimulatorLink:
             newest = self._decode(data)
             if newest is not None:
                 state = newest
-                self.sock.settimeout(0.0)  # drain what is queued, keep the newest
+                timeout_s = 0.0  # drain what is queued, keep the newest
+                self._poller.event()
 
     def _decode(self, data: bytes) -> StateFrame | None:
         self.stats.received += 1

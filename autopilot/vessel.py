@@ -55,6 +55,7 @@ from vehicle_sim.sitl_protocol import ActuatorFrame, LinkStats, StateFrame, mavl
 log = logging.getLogger("asv-autopilot")
 ACTIVE_MODES = (Mode.FORMATION, Mode.LEADER_PATH)
 STALE_WINDOW_US = 1_000_000  # states at most this much older than the last: late, not a restart
+GROUND_SERVICE_S = 0.005  # wall s between services of the ground link, heartbeats, telemetry
 
 
 class Link(Protocol):
@@ -379,12 +380,15 @@ class VesselAutopilot:
         leader's samples reach it.
         """
         started = False
+        next_service = 0.0
         while not should_stop():
-            self.service_ground()
-            if not started:
-                self.bus.publish_hello(self.spec.north_m, self.spec.east_m)
-            if started or not self.spec.is_follower or self.bus.poll_leader_heard():
-                self.heartbeat_due()
+            if (now := time.monotonic()) >= next_service:  # not at every step of a fast lockstep
+                next_service = now + GROUND_SERVICE_S
+                self.service_ground()
+                if not started:
+                    self.bus.publish_hello(self.spec.north_m, self.spec.east_m)
+                if started or not self.spec.is_follower or self.bus.poll_leader_heard():
+                    self.heartbeat_due()
             frame = self.link.receive_state(timeout_s=0.05)
             if frame is None:
                 continue

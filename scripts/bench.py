@@ -37,6 +37,7 @@ from vehicle_sim.batch import Vary, make_variants, run_batch
 from vehicle_sim.inprocess import ClosedLoop, Records, RunSpec, run
 from vehicle_sim.model import DO_PAN, ActuatorLimits, Perturbations, VesselModel
 from vehicle_sim.scenario import ControllerKind, Scenario, VesselSpec, load_scenario
+from vehicle_sim.spin_wait import SpinPoller
 
 DT = 0.01
 BASELINE_TOLERANCE = 1e-9  # max |state difference| (m, rad, m/s, rad/s) baseline vs kernels
@@ -396,20 +397,28 @@ def in_child(name: str, quick: bool) -> dict[str, float]:
 # --- the UDP floor and the SITL stack --------------------------------------------------------
 
 
-def bench_udp_floor(round_trips: int) -> float:
-    """Median µs of a 64-byte UDP round trip between two Python processes on 127.0.0.1."""
+def bench_udp_floor(round_trips: int, spin: bool) -> float:
+    """Median µs of a 64-byte UDP round trip between two Python processes on 127.0.0.1,
+    both blocking in recv, or (spin) both polling with sched_yield() in between, as
+    the lockstep stack does (vehicle_sim.spin_wait)."""
     echo = subprocess.Popen(
-        [sys.executable, "-c", _ECHO], stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True
+        [sys.executable, "-c", _ECHO, "spin" if spin else "block"],
+        stdout=subprocess.PIPE,
+        stdin=subprocess.DEVNULL,
+        text=True,
     )
     assert echo.stdout is not None
     port = int(echo.stdout.readline())
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.settimeout(2.0)
+    poller = SpinPoller([sock], 2.0 if spin else 0.0)
     samples = []
     try:
         for _ in range(round_trips):
             start = time.perf_counter()
             sock.sendto(b"x" * 64, ("127.0.0.1", port))
+            poller.event()
+            poller.wait(2.0)
             sock.recv(128)
             samples.append(1e6 * (time.perf_counter() - start))
     finally:
@@ -420,11 +429,15 @@ def bench_udp_floor(round_trips: int) -> float:
 
 
 _ECHO = """
-import socket
+import socket, sys
+from vehicle_sim.spin_wait import SpinPoller
 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 s.bind(("127.0.0.1", 0))
+poller = SpinPoller([s], 2.0 if sys.argv[1] == "spin" else 0.0)
 print(s.getsockname()[1], flush=True)
 while True:
+    poller.event()
+    poller.wait(60.0)
     data, addr = s.recvfrom(128)
     if not data:
         break
@@ -458,9 +471,11 @@ def _peak_rss_kb(pid: int) -> int | None:
     return None
 
 
-def bench_sitl(vessels: int, duration_s: float, port_base: int) -> dict[str, float]:
-    """The launcher's lockstep run; peak RSS: the sum of every process's VmHWM, sampled
-    every 0.2 s (a process's last sample before it exits)."""
+def bench_sitl(
+    vessels: int, duration_s: float, port_base: int, spin_ms: float | None = None
+) -> dict[str, float]:
+    """The launcher's lockstep run (with --spin-ms if given); peak RSS: the sum of every
+    process's VmHWM, sampled every 0.2 s (a process's last sample before it exits)."""
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / f"vee-{vessels}.toml"
         path.write_text(vee_formation_toml(vessels), encoding="utf-8")
@@ -480,6 +495,7 @@ def bench_sitl(vessels: int, duration_s: float, port_base: int) -> dict[str, flo
             str(port_base),
             "--zenoh-port-base",
             str(port_base + 100),
+            *([] if spin_ms is None else ["--spin-ms", str(spin_ms)]),
         ]
         peak: dict[int, int] = {}
         with subprocess.Popen(cmd, stdout=subprocess.DEVNULL) as proc:
@@ -527,7 +543,9 @@ def main() -> int:
     results["us_per_vessel_step"] = per_step
     results["us_per_vessel_step_unrecorded"] = unrecorded
     results["in_process_wall"] = fleet_wall
-    results["udp_floor_us_p50"] = bench_udp_floor(500 if args.quick else 2000)
+    trips = 500 if args.quick else 2000
+    results["udp_floor_us_p50"] = bench_udp_floor(trips, spin=False)
+    results["udp_floor_spin_us_p50"] = bench_udp_floor(trips, spin=True)
     # simulated seconds per fleet size (bigger fleets run slower: keep the wall time bounded)
     plan = {5: 2.0, 10: 1.0, 20: 1.0} if args.quick else {5: 30.0, 10: 15.0, 20: 10.0}
     rtf: dict[str, float] = {}
@@ -542,6 +560,9 @@ def main() -> int:
             "p99": status["step_latency_us_p99"],
         }
     results["sitl_rtf"] = rtf
+    print(f"SITL lockstep, 5 vessels, {plan[5]:g} s, blocking waits ...", file=sys.stderr)
+    blocking = bench_sitl(5, plan[5], 24560 + 200 * len(plan), spin_ms=0.0)
+    results["sitl_rtf_5_blocking"] = float(blocking["real_time_factor"])
     results["sitl_duration_s"] = {str(n): d for n, d in plan.items()}
     results["step_latency_us_p50"] = float(latency["5"]["p50"])
     results["step_latency_us_p99"] = float(latency["5"]["p99"])
@@ -589,16 +610,29 @@ def print_table(r: dict) -> None:
             "< 60 s (100 s)",
         )
     )
-    rows.append(("plain UDP round trip, p50 (µs)", f"{r['udp_floor_us_p50']:.0f}", ""))
+    rows.append(
+        (
+            "plain UDP round trip, p50 (µs)",
+            f"{r['udp_floor_us_p50']:.0f} blocking, {r['udp_floor_spin_us_p50']:.0f} polling",
+            "",
+        )
+    )
     for n, value in r["sitl_rtf"].items():
         lat = r["step_latency_us"][n]
         rows.append(
             (
                 f"SITL lockstep, {n} vessels ({r['sitl_duration_s'][n]:g} s)",
                 f"{value:.1f}x real time, latency p50 {lat['p50']:.0f} µs, p99 {lat['p99']:.0f} µs",
-                {"5": ">= 20x", "20": ">= 5x"}.get(n, ""),
+                {"5": ">= 10x (issue 3), 20x (issue 6)", "20": ">= 5x"}.get(n, ""),
             )
         )
+    rows.append(
+        (
+            f"SITL lockstep, 5 vessels ({r['sitl_duration_s']['5']:g} s), --spin-ms 0",
+            f"{r['sitl_rtf_5_blocking']:.1f}x real time",
+            "",
+        )
+    )
     for name, mb in r["peak_rss_mb"].items():
         rows.append((f"peak RSS, {name} (MB)", f"{mb:.0f}", ""))
     width = max(len(a) for a, _, _ in rows)

@@ -20,6 +20,7 @@ from vehicle_sim.scenario import (
     load_scenario,
     shipped_scenarios,
 )
+from vehicle_sim.spin_wait import SPIN_MS
 
 
 def _non_negative(text: str, allow_zero: bool) -> float:
@@ -100,6 +101,18 @@ def run_main(prog: str, main: Callable[[], int]) -> int:
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
         return 130
+
+
+def add_spin_option(p: argparse.ArgumentParser) -> None:
+    """--spin-ms: how long lockstep waits poll before blocking (`vehicle_sim.spin_wait`)."""
+    p.add_argument(
+        "--spin-ms",
+        type=non_negative_float,
+        default=SPIN_MS,
+        metavar="MS",
+        help="lockstep: poll for the next state or answer (yielding the CPU) for up to MS ms "
+        f"before blocking; 0: always block ({SPIN_MS:g}; README, 'Speed')",
+    )
 
 
 def add_scenario_options(

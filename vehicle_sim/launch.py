@@ -30,6 +30,7 @@ from autopilot.bus import ZENOH_PORT_BASE
 from autopilot.link import GCS_ADDRESS, GCS_PORT_BASE
 from vehicle_sim.cli_common import (
     add_scenario_options,
+    add_spin_option,
     output_dir,
     port_number,
     positive_float,
@@ -86,6 +87,7 @@ def parser() -> argparse.ArgumentParser:
         "headless, recording DIR/gcs.tlog); quitting it ends the run",
     )
     p.add_argument("--autopilot-timeout", type=positive_float, default=1.0)
+    add_spin_option(p)
     keys = p.add_mutually_exclusive_group()
     keys.add_argument(
         "--signing-key",
@@ -358,6 +360,7 @@ def _run(
 ) -> int:
     gcs = _start_gcs(args, scenario, out, stack, signing)
     clock = ["--realtime", "--speed", str(args.speed)] if args.realtime else []
+    clock += ["--spin-ms", str(args.spin_ms)]
     sim = stack.start(
         "sim",
         "vehicle_sim.sim_cli",
@@ -401,7 +404,7 @@ def _run(
             args.zenoh_router,
         ]
     controller = ["--controller", args.controller] if args.controller else []
-    rt = ["--realtime"] if args.realtime else []
+    rt = [*(["--realtime"] if args.realtime else []), "--spin-ms", str(args.spin_ms)]
     zenoh_faults = ["--zenoh-faults", args.zenoh_faults, "--fault-seed", str(args.fault_seed)]
     autopilot_args = {
         v.id: [

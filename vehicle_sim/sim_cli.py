@@ -15,6 +15,7 @@ import numpy as np
 
 from vehicle_sim.cli_common import (
     add_scenario_options,
+    add_spin_option,
     output_dir,
     port_number,
     positive_float,
@@ -43,6 +44,7 @@ def parser() -> argparse.ArgumentParser:
         "--realtime", action="store_true", help="follow the wall clock (default lockstep)"
     )
     p.add_argument("--speed", type=positive_float, default=1.0, help="real-time speed-up (1)")
+    add_spin_option(p)
     p.add_argument(
         "--autopilot-timeout",
         type=positive_float,
@@ -89,7 +91,8 @@ def _main(argv: list[str] | None) -> int:
     )
     ids = [v.id for v in scenario.vessels]
     faults = LinkFaults.parse(args.link_faults, args.fault_seed)
-    link = SimLink(args.host, args.port_base, ids, scenario.limits, faults)
+    spin_s = 0.0 if args.realtime else args.spin_ms / 1000.0
+    link = SimLink(args.host, args.port_base, ids, scenario.limits, faults, spin_s)
     recorder = recorder_from_args(args, scenario, out)
     trajectories = TrajectoryWriter(out / "trajectories.csv", np.array(ids))
 

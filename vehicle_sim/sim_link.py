@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import errno
 import logging
-import select
 import socket
 import time
 from dataclasses import dataclass
@@ -35,6 +34,7 @@ from vehicle_sim.sitl_protocol import (
     new_codec,
     parse_datagram,
 )
+from vehicle_sim.spin_wait import SpinPoller
 
 log = logging.getLogger("asv-sim.link")
 MAX_DATAGRAM = 2048
@@ -68,6 +68,7 @@ class SimLink:
         vessel_ids: list[int],
         limits: ActuatorLimits,
         faults: LinkFaults | None = None,
+        spin_s: float = 0.0,
     ) -> None:
         self.vessel_ids = vessel_ids
         self.limits = limits
@@ -81,6 +82,7 @@ class SimLink:
             raise
         self._parsers = [new_codec(SIM_SYSTEM_ID, SIM_COMPONENT_ID) for _ in vessel_ids]
         self._index_of_fd = {s.fileno(): i for i, s in enumerate(self.sockets)}
+        self._poller = SpinPoller(self.sockets, spin_s)
         self.peers: list[tuple[str, int] | None] = [None] * len(vessel_ids)
         self.stats = [LinkStats() for _ in vessel_ids]
         self.modes: list[int | None] = [None] * len(vessel_ids)  # custom_mode of the last HEARTBEAT
@@ -112,6 +114,7 @@ class SimLink:
             s.close()
 
     def send_state(self, index: int, frame: StateFrame) -> None:
+        self._poller.event()
         data = encode_state(self.codec, frame)
         if self.faults is None:
             self._sendto(index, data)
@@ -151,12 +154,10 @@ class SimLink:
                 timeout_s = 0.0  # something to hand over already: just drain the sockets
             elif nxt is not None:
                 timeout_s = min(timeout_s, nxt - time.monotonic())
-        try:
-            ready, _, _ = select.select(self.sockets, [], [], max(0.0, timeout_s))
-        except InterruptedError:
-            return out
-        for sock in ready:
-            index = self._index_of_fd[sock.fileno()]
+        for fd in self._poller.wait(timeout_s):
+            index = self._index_of_fd[fd]
+            sock = self.sockets[index]
+            self._poller.event()
             while True:
                 try:
                     data, addr = sock.recvfrom(MAX_DATAGRAM)

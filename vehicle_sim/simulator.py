@@ -34,7 +34,7 @@ from vehicle_sim.sitl_protocol import StateFrame, dt_usec
 
 log = logging.getLogger("asv-sim")
 
-ON_STEPS_EVERY_S = 1.0  # simulated s between calls of Simulator.run's on_steps
+ON_STEPS_EVERY_S = 1.0  # wall s between calls of Simulator.run's on_steps (see run)
 
 
 @contextlib.contextmanager
@@ -207,8 +207,10 @@ class Simulator:
         """Integrate all steps; stops early (results kept) on KeyboardInterrupt.
 
         `on_steps(t_s, states, tau)` gets the steps recorded since its previous call,
-        every ON_STEPS_EVERY_S of simulated time and once at the end (also when
-        interrupted), each step exactly once: the live recording's hook.
+        every ON_STEPS_EVERY_S of wall time and once at the end (also when
+        interrupted), each step exactly once: the live recording's hook. (By wall time,
+        not simulated time: a Rerun call costs ~6 ms whatever its length, so a fast
+        lockstep hands over long chunks and a real-time run the same one second.)
         """
         c = self.clock
         step_us = dt_usec(c.dt_s)
@@ -218,8 +220,8 @@ class Simulator:
         last_rx = [time.monotonic()] * n
         start = time.monotonic()
         chunk = max(1, self.steps // 100)
-        every = max(1, round(ON_STEPS_EVERY_S / c.dt_s))
         handed = 0  # steps given to on_steps so far
+        handed_s = start  # when (monotonic s): a chunk per wall second, whatever the speed
         try:
             for k in range(self.steps):
                 t_usec = k * step_us
@@ -252,10 +254,11 @@ class Simulator:
                 x = self.dynamics.rk4_step(k * c.dt_s, x, tau, c.dt_s)
                 if progress is not None and (k + 1) % chunk == 0:
                     progress(k + 1, self.steps)
-                if on_steps is not None and self.done - handed >= every:
+                now = time.monotonic()
+                if on_steps is not None and now - handed_s >= ON_STEPS_EVERY_S:
                     with interrupts_deferred():
                         on_steps(*self._recorded(handed, self.done))
-                        handed = self.done
+                        handed, handed_s = self.done, now
         except KeyboardInterrupt:
             log.warning("interrupted after %d of %d steps", self.done, self.steps)
         self.result.wall_s = time.monotonic() - start

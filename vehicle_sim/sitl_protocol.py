@@ -59,7 +59,16 @@ def parse_datagram(codec: mavlink.MAVLink, data: bytes) -> list[mavlink.MAVLink_
 
     Each datagram is parsed from an empty buffer: a truncated frame must not wait for
     (and swallow) the start of the next datagram, as pymavlink's stream parser would.
+    A datagram that is exactly one MAVLink 2 frame (every frame of this protocol) goes
+    straight to pymavlink's decode(), without its byte-stream state machine.
     """
+    if _one_v2_frame(data):
+        try:
+            return [codec.decode(bytearray(data))]
+        except mavlink.MAVError as exc:
+            return [mavlink.MAVLink_bad_data(bytearray(data), exc.message)]
+        except Exception:  # as below: pymavlink raises more than MAVError on some frames
+            return [None]
     codec.buf = bytearray()
     codec.buf_index = 0
     codec.expected_length = mavlink.HEADER_LEN_V1 + 2
@@ -68,6 +77,18 @@ def parse_datagram(codec: mavlink.MAVLink, data: bytes) -> list[mavlink.MAVLink_
         return list(codec.parse_buffer(data) or [])
     except Exception:  # pymavlink raises on some malformed frames even when robust
         return [None]
+
+
+def _one_v2_frame(data: bytes) -> bool:
+    """The datagram is one MAVLink 2 frame by its header: marker, known incompat flags,
+    and a length that is the frame's (header, payload, CRC, signature if flagged)."""
+    if len(data) < mavlink.HEADER_LEN_V2 + 2 or data[0] != mavlink.PROTOCOL_MARKER_V2:
+        return False
+    flags = data[2]
+    if flags & ~mavlink.MAVLINK_IFLAG_SIGNED:
+        return False
+    signature = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN if flags else 0
+    return len(data) == mavlink.HEADER_LEN_V2 + data[1] + 2 + signature
 
 
 def dt_usec(dt_s: float) -> int:
