@@ -8,6 +8,8 @@ Every datagram is validated: not MAVLink, wrong system id, unexpected type,
 non-finite or out-of-range values are counted and logged once per reason.
 With `faults` set, every datagram in both directions goes through a seeded
 `vehicle_sim.faults.FaultInjector` (loss, duplication, reordering, delay).
+With `spin_s` > 0 (lockstep) a wait polls the sockets for up to spin_s after the last
+state sent or datagram taken before it blocks (`vehicle_sim.spin_wait`).
 """
 
 from __future__ import annotations
