@@ -447,16 +447,7 @@ def bounded_run(
     """Run cmd to completion in a new process group (fails the test after timeout_s);
     on leaving the block, SIGKILL whatever is left in that group."""
     args = list(map(str, cmd))
-    popen = subprocess.Popen(
-        args,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        stdin=subprocess.DEVNULL,
-        text=True,
-        env=env or ENV,
-        start_new_session=True,
-    )
-    try:
+    with running(args, env=env) as popen:
         try:
             out, err = popen.communicate(timeout=timeout_s)
         except subprocess.TimeoutExpired:
@@ -464,30 +455,32 @@ def bounded_run(
             out, err = popen.communicate(timeout=30)
             pytest.fail(f"{' '.join(args[:4])} did not finish within {timeout_s} s:\n{err[-3000:]}")
         yield Finished(args, popen.returncode, out, err, popen.pid)
-    finally:
-        kill_group(popen.pid)
-        if popen.poll() is None:
-            popen.kill()
-            popen.wait(10)
 
 
 @contextlib.contextmanager
-def running(cmd: Sequence[str]) -> Iterator[subprocess.Popen]:
-    """cmd in its own process group; whatever is left of the group is killed on leaving."""
+def running(
+    cmd: Sequence[str],
+    env: dict[str, str] | None = None,
+    stdin: int = subprocess.DEVNULL,
+    output: int = subprocess.PIPE,
+) -> Iterator[subprocess.Popen]:
+    """cmd in its own process group (stdout and stderr to `output`, text); whatever is
+    left of the group is SIGKILLed on leaving and the process reaped."""
     popen = subprocess.Popen(
         list(map(str, cmd)),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        stdin=subprocess.DEVNULL,
+        stdout=output,
+        stderr=output,
+        stdin=stdin,
         text=True,
-        env=ENV,
+        env=env or ENV,
         start_new_session=True,
     )
     try:
         yield popen
     finally:
         kill_group(popen.pid)
-        with contextlib.suppress(subprocess.TimeoutExpired):
+        # (ValueError: the test has read the pipes to their end already)
+        with contextlib.suppress(subprocess.TimeoutExpired, ValueError):
             popen.communicate(timeout=30)
 
 

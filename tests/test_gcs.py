@@ -33,6 +33,7 @@ from sitl_helpers import (
     bounded_udp,
     free_port_block,
     port_plan,
+    running,
 )
 
 from autopilot.modes import Mode
@@ -446,25 +447,11 @@ def gcs_cmd(port: int, tlog: Path, *extra: str) -> list[str]:
 
 @contextlib.contextmanager
 def gcs_process(port: int, tlog: Path, *extra: str) -> Iterator[subprocess.Popen[str]]:
-    proc = subprocess.Popen(
-        gcs_cmd(port, tlog, *extra),
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=ENV,
-        start_new_session=True,
-    )
-    try:
+    with running(gcs_cmd(port, tlog, *extra)) as proc:
         assert proc.stdout is not None
         ready = proc.stdout.readline()
         assert ready == f"READY {HOST}:{port}\n", proc.stderr.read() if proc.stderr else ""
         yield proc
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        with contextlib.suppress(ValueError):  # the test may have read the pipes already
-            proc.communicate(timeout=10)
 
 
 def wait_for(condition: Callable[[], bool], timeout_s: float, what: str) -> None:
@@ -537,29 +524,16 @@ def test_cmd_script_runs_in_order_and_reports_failures(tmp_path: Path):
 def test_prompt_from_a_pipe_runs_commands(tmp_path: Path):
     port = free_port_block(1)
     v = FakeVehicle(3, (HOST, port))
-    proc = subprocess.Popen(
-        gcs_cmd(port, tmp_path / "g.tlog"),
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=ENV,
-        start_new_session=True,
-    )
-    try:
-        with vehicles_running(v):
-            assert proc.stdout.readline().startswith("READY")
-            proc.stdin.write("bogus\n")
-            proc.stdin.flush()
-            wait_for(lambda: v.of_type("HEARTBEAT"), 5.0, "GCS heartbeat")
-            proc.stdin.write("arm 3; mode 3 hold\n")
-            proc.stdin.flush()
-            wait_for(lambda: v.armed and v.mode == Mode.HOLD, 5.0, "armed in HOLD")
-            out, err = proc.communicate("quit\n", timeout=10)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate(timeout=10)
+    cmd = gcs_cmd(port, tmp_path / "g.tlog")
+    with running(cmd, stdin=subprocess.PIPE) as proc, vehicles_running(v):
+        assert proc.stdout.readline().startswith("READY")
+        proc.stdin.write("bogus\n")
+        proc.stdin.flush()
+        wait_for(lambda: v.of_type("HEARTBEAT"), 5.0, "GCS heartbeat")
+        proc.stdin.write("arm 3; mode 3 hold\n")
+        proc.stdin.flush()
+        wait_for(lambda: v.armed and v.mode == Mode.HOLD, 5.0, "armed in HOLD")
+        out, err = proc.communicate("quit\n", timeout=10)
     assert proc.returncode == 0, err
     assert "unknown command 'bogus'" in err and "vehicle 3: arm: ACCEPTED" in err
     assert "Traceback" not in out + err

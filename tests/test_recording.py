@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from sitl_helpers import SitlStack, free_port_block, port_plan
+from sitl_helpers import SitlStack, free_port_block, port_plan, running
 
 from vehicle_sim import run_cli
 from vehicle_sim.recording import FormationRecorder, RecorderConfig, viewer_command
@@ -240,22 +240,12 @@ time.sleep(120)  # killed here: never closed
 
 def test_killed_writer_is_repaired_by_merge(tmp_path: Path) -> None:
     raw, fixed = tmp_path / "formation.rrd", tmp_path / "formation-fixed.rrd"
-    writer = subprocess.Popen(
-        [sys.executable, "-c", _WRITER, str(raw), str(Path(__file__).parent)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        stdin=subprocess.DEVNULL,
-        text=True,
-        env=ENV,
-        start_new_session=True,
-    )
-    try:
+    # (leaving `running` SIGKILLs the writer's group)
+    cmd = [sys.executable, "-c", _WRITER, raw, Path(__file__).parent]
+    with running(cmd, env=ENV) as writer:
         assert writer.stdout is not None
         lines = [writer.stdout.readline().strip() for _ in range(3)]
         assert lines == ["LOGGED 0.99", "LOGGED 1.99", "LOGGED 2.99"], writer.stderr.read()
-    finally:
-        os.killpg(writer.pid, signal.SIGKILL)
-        writer.communicate(timeout=30)
     assert writer.returncode == -signal.SIGKILL
     assert not verified(raw)  # no footer
     merge = rrd("merge", "--continue-on-error", raw, "-o", fixed)
@@ -286,23 +276,13 @@ def rerun_server(*args: str) -> Iterator[int]:
     """A `rerun` gRPC server on 127.0.0.1 (a free port, yielded) standing in for a viewer;
     SIGKILLed with its child on leaving."""
     port = free_port_block(1)
-    server = subprocess.Popen(
-        [RERUN, "--bind", "127.0.0.1", "--port", str(port), *args],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        stdin=subprocess.DEVNULL,
-        env=ENV,
-        start_new_session=True,
-    )
-    try:
+    cmd = [RERUN, "--bind", "127.0.0.1", "--port", port, *args]
+    with running(cmd, env=ENV, output=subprocess.DEVNULL) as server:
         deadline = time.monotonic() + 30
         while not _listening(port):
             assert server.poll() is None and time.monotonic() < deadline, "no rerun server"
             time.sleep(0.1)
         yield port
-    finally:
-        os.killpg(server.pid, signal.SIGKILL)
-        server.wait(30)
 
 
 def test_spawn_streams_to_a_viewer_on_loopback(tmp_path: Path) -> None:

@@ -8,7 +8,6 @@ from __future__ import annotations
 import math
 import re
 import signal
-import subprocess
 import time
 from pathlib import Path
 
@@ -18,9 +17,9 @@ from sitl_helpers import (
     ENV,
     SitlStack,
     bounded_run,
-    kill_group,
     port_plan,
     read_text,
+    running,
     sitl_command,
     terminate,
 )
@@ -263,16 +262,7 @@ def test_interrupted_sitl_run_merges_what_exists(tmp_path: Path) -> None:
     holds both up to the interruption."""
     out = tmp_path / "run"
     cmd = sitl_command(out, 300.0, port_plan(len(SCENARIO.vessels)), "--recording-id", "cut")
-    popen = subprocess.Popen(
-        cmd,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        stdin=subprocess.DEVNULL,
-        text=True,
-        env=RERUN_ENV,
-        start_new_session=True,
-    )
-    try:
+    with running(cmd, env=RERUN_ENV) as popen:
         deadline = time.monotonic() + 120.0
         csv = out / "trajectories.csv"
         while not (csv.is_file() and csv.stat().st_size > 300_000):  # ≈ 6 s simulated
@@ -280,8 +270,6 @@ def test_interrupted_sitl_run_merges_what_exists(tmp_path: Path) -> None:
             time.sleep(0.2)
         popen.send_signal(signal.SIGINT)
         stdout, stderr = popen.communicate(timeout=90)
-    finally:
-        kill_group(popen.pid)
     assert popen.returncode == 130 and "Traceback" not in stderr, stderr[-3000:]
     assert "recording: formation.rrd: merged from sim.rrd, gcs.rrd" in stdout
     _assert_merged_run(out, "cut", 4.0)
