@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numba import njit
@@ -27,7 +27,7 @@ from autopilot.gains import FormationGains, LeaderGains
 from autopilot.leader import LeaderAutopilot, LeaderOutput, LeaderState, PathGeometry
 from autopilot.los import los_measurement, wrap
 from vehicle_sim.errors import ConfigError
-from vehicle_sim.model import FloatArray
+from vehicle_sim.model import ActuatorLimits, FloatArray
 from vehicle_sim.scenario import ControllerKind, Scenario, VesselSpec
 
 _NO_NOISE = np.zeros((0, 2))  # s_noise when there is none (empty: never written)
@@ -160,6 +160,17 @@ class FleetControl:
         self.formation = FormationController(
             gains, old.limits, old.model, old.model_based, old.observer
         )
+
+    def set_limits(self, limits: ActuatorLimits) -> None:
+        """New actuator limits, in force from the next step: the followers' saturation and
+        pseudo-control hedging of (41)-(42)/(54) and the leaders' clamps; every state kept."""
+        old = self.formation
+        self.formation = FormationController(
+            old.gains, limits, old.model, old.model_based, old.observer, old.row_gains
+        )
+        lead = self.leader_autopilot
+        self.leader_autopilot = LeaderAutopilot(lead.geometry, lead.gains, limits, old.model)
+        self.scenario = replace(self.scenario, limits=limits)
 
     def set_command(self, follower_row: int, range_m: float, bearing_rad: float) -> None:
         """A new command s_c = (ρ_c, λ_c) for follower `follower_row` (its index in

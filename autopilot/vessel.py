@@ -259,12 +259,8 @@ class VesselAutopilot:
         """Put new settings in force without resetting the controller."""
         old, self.settings = self.settings, new
         if new.limits != old.limits:  # the controller saturates to (and PCH uses) the limits
-            fleet = FleetControl(replace(self.scenario, limits=new.limits), (self.spec,), new.gains)
-            fleet.formation_state = self.fleet.formation_state
-            fleet.leader_states = self.fleet.leader_states
-            fleet.s_c = self.fleet.s_c
-            self.fleet = fleet
-        elif new.gains != old.gains:
+            self.fleet.set_limits(new.limits)
+        if new.gains != old.gains:
             self.fleet.set_gains(new.gains)
         if (new.range_m, new.bearing_rad) != (old.range_m, old.bearing_rad):
             assert new.range_m is not None and new.bearing_rad is not None

@@ -321,6 +321,24 @@ def test_set_gains_takes_effect_at_the_next_step_and_keeps_the_state():
     np.testing.assert_array_equal(a.s_d, c.s_d)
 
 
+def test_set_limits_equals_a_controller_built_with_them_and_keeps_the_state():
+    scenario = load_scenario("paper-line")
+    tight = dataclasses.replace(scenario.limits, surge_force_max_n=6.0, yaw_moment_max_nm=1.0)
+    changed = FleetControl(scenario, scenario.vessels, DEFAULT)
+    x, previous, _ = closed_loop(changed, 300)
+    state, leaders = changed.formation_state, changed.leader_states
+    changed.set_limits(tight)
+    assert changed.formation_state is state and changed.leader_states is leaders  # no reset
+    reference = FleetControl(dataclasses.replace(scenario, limits=tight), scenario.vessels, DEFAULT)
+    reference.formation_state, reference.leader_states = state, leaders
+    rows = [scenario.index[v.leader] for v in changed.followers]
+    a = changed.step(x, previous[rows, :2], DT)
+    b = reference.step(x, previous[rows, :2], DT)
+    np.testing.assert_array_equal(a.tau, b.tau)
+    np.testing.assert_array_equal(changed.formation_state.u_d, reference.formation_state.u_d)
+    assert np.all(a.tau[:, 0] <= 6.0) and np.all(np.abs(a.tau[:, 1]) <= 1.0)
+
+
 def test_set_gains_refuses_a_new_neuron_count():
     scenario = load_scenario("paper-line")
     fleet = FleetControl(scenario, scenario.vessels, DEFAULT)
