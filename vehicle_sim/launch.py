@@ -359,8 +359,8 @@ def _run(
     signing: list[str],
 ) -> int:
     gcs = _start_gcs(args, scenario, out, stack, signing)
-    clock = ["--realtime", "--speed", str(args.speed)] if args.realtime else []
-    clock += ["--spin-ms", str(args.spin_ms)]
+    spin = ["--spin-ms", str(args.spin_ms)]  # the simulator's and every autopilot's
+    clock = [*(["--realtime", "--speed", str(args.speed)] if args.realtime else []), *spin]
     sim = stack.start(
         "sim",
         "vehicle_sim.sim_cli",
@@ -404,7 +404,7 @@ def _run(
             args.zenoh_router,
         ]
     controller = ["--controller", args.controller] if args.controller else []
-    rt = [*(["--realtime"] if args.realtime else []), "--spin-ms", str(args.spin_ms)]
+    rt = [*(["--realtime"] if args.realtime else []), *spin]
     zenoh_faults = ["--zenoh-faults", args.zenoh_faults, "--fault-seed", str(args.fault_seed)]
     autopilot_args = {
         v.id: [
