@@ -42,6 +42,7 @@ from types import TracebackType
 import numpy as np
 
 from gcs.fleet_view import text_field
+from vehicle_sim.interrupts import interrupts_deferred
 from vehicle_sim.recording import FormationRecorder
 from vehicle_sim.scenario import Scenario
 from vehicle_sim.sitl_protocol import mavlink
@@ -160,17 +161,19 @@ class TelemetryRecording:
         log.info("vehicle %d: %s = %g after t = %.2f s (recorded)", sysid, name, value, t_s)
 
     def flush(self) -> None:
-        """Send the buffered rows and write them to the file."""
+        """Send the buffered rows and write them to the file (a Ctrl-C waits for the end:
+        interrupted half-way, the rows taken out of the buffer would be lost)."""
         self._next_flush_s = time.monotonic() + self.flush_period_s
-        rows, self._rows = self._rows, {}
-        for (vid, name), samples in rows.items():
-            t = np.array([t_s for t_s, _ in samples])
-            values = np.array([v for _, v in samples])
-            if name == "target":
-                self.recorder.log_target(vid, t, values[:, :2], values[:, 2:])
-            else:
-                self.recorder.log_follower(vid, t, **{name: values})
-        self.recorder.flush()
+        with interrupts_deferred():
+            rows, self._rows = self._rows, {}
+            for (vid, name), samples in rows.items():
+                t = np.array([t_s for t_s, _ in samples])
+                values = np.array([v for _, v in samples])
+                if name == "target":
+                    self.recorder.log_target(vid, t, values[:, :2], values[:, 2:])
+                else:
+                    self.recorder.log_follower(vid, t, **{name: values})
+            self.recorder.flush()
 
     def close(self) -> None:
         """Send what is buffered and close the file (it gets its footer)."""

@@ -165,6 +165,35 @@ def test_telemetry_recording(tmp_path: Path) -> None:
     assert static_cell(path, "/map/targets/1", "Points2D:labels") == "[F1* set]"
 
 
+def test_ctrl_c_during_a_flush_loses_no_rows(tmp_path: Path) -> None:
+    """A Ctrl-C that arrives while the buffered rows are being sent is delivered after
+    the last of them: every entity gets its rows (a KeyboardInterrupt half-way through
+    used to lose the rows not sent yet: seen in CI as one follower's NN outputs missing)."""
+    f1, f2 = Vehicle(1), Vehicle(2)
+    path = tmp_path / "gcs.rrd"
+    with TelemetryRecording(path, SCENARIO, "cut", flush_period_s=3600.0) as recording:
+        for k in range(6):
+            for msg in [*_telemetry(f1, 500 * k, k), *_telemetry(f2, 500 * k, k)]:
+                recording.handle(msg)
+        log_follower = recording.recorder.log_follower
+        calls: list[int] = []
+
+        def interrupted(vessel_id: int, t_s: np.ndarray, **series: np.ndarray) -> None:
+            calls.append(vessel_id)
+            if len(calls) == 1:
+                signal.raise_signal(signal.SIGINT)
+            log_follower(vessel_id, t_s, **series)
+
+        recording.recorder.log_follower = interrupted  # type: ignore[method-assign]
+        with pytest.raises(KeyboardInterrupt):
+            recording.flush()
+        assert len(calls) == 6  # 2 followers × (s_e, nn_output, varrho_hat), then the signal
+    spans = timelines(path)
+    for fid in (1, 2):
+        for entity in TELEMETRY:
+            assert spans[f"{entity}/{fid}"] == (1, 6, 0.0, 2.5), (entity, fid)
+
+
 def _plant_part(path: Path, recording_id: str, steps: int = 200) -> None:
     t = np.arange(steps) * 0.01
     states = np.repeat(SCENARIO.initial_states()[None], steps, axis=0)

@@ -16,17 +16,15 @@ An autopilot answers a repeated state with the controls it already computed.
 
 from __future__ import annotations
 
-import contextlib
 import logging
-import signal
-import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from vehicle_sim.dynamics import STATE_DIM, Dynamics
+from vehicle_sim.interrupts import interrupts_deferred
 from vehicle_sim.model import FloatArray
 from vehicle_sim.scenario import Scenario
 from vehicle_sim.sim_link import Received, SimLink
@@ -35,28 +33,6 @@ from vehicle_sim.sitl_protocol import StateFrame, dt_usec
 log = logging.getLogger("asv-sim")
 
 ON_STEPS_EVERY_S = 1.0  # wall s between calls of Simulator.run's on_steps (see run)
-
-
-@contextlib.contextmanager
-def interrupts_deferred() -> Iterator[None]:
-    """SIGINT and SIGTERM held back while the block runs, then delivered: a Ctrl-C or
-    SIGTERM lands between two `on_steps` calls, never inside one (which would leave
-    its outputs with part of a chunk, and the chunk then handed over again)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    caught: list[int] = []
-    previous = {
-        sig: signal.signal(sig, lambda s, _frame: caught.append(s))
-        for sig in (signal.SIGINT, signal.SIGTERM)
-    }
-    try:
-        yield
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, signal.SIG_DFL if handler is None else handler)
-        if caught:
-            signal.raise_signal(caught[0])
 
 
 @dataclass(frozen=True)
