@@ -11,9 +11,11 @@ HELLO_TIME_USEC), and a follower announces itself to the simulator only once one
 of its leader's samples came through: Zenoh propagates declarations
 asynchronously, and a sample published before the route exists is lost.
 
-A follower whose leader is alive (its token is there) but sends no position for
-RESUBSCRIBE_S declares its subscriber again (counted in `resubscriptions`): Zenoh was
-seen to leave one follower without positions after its leader came back from a freeze.
+A follower that has been waiting RESUBSCRIBE_S for a position of a leader that is alive
+(its token is there) declares its subscriber again (counted in `resubscriptions`): Zenoh
+was seen to leave one follower without positions after its leader came back from a
+freeze. Waiting counts from the first unanswered `leader_sample` call after the last
+sample heard, so a stack that is merely stalled (no steps asked for) never resubscribes.
 
 With `faults` set, the leader's samples go through a seeded
 `vehicle_sim.faults.FaultInjector` as they arrive (loss, duplication, reordering,
@@ -137,7 +139,8 @@ class FleetBus:
         self._positions: zenoh.Subscriber | None = None
         self._alive = None
         self.resubscriptions = 0
-        self._heard_s = self._subscribed_s = self._alive_since_s = time.monotonic()
+        self._subscribed_s = self._alive_since_s = time.monotonic()
+        self._wanting_since_s: float | None = None  # since when a position is wanted, unheard
         if leader_id is not None:
             self._subscribe_positions()
             self._alive = self.session.liveliness().declare_subscriber(
@@ -167,7 +170,7 @@ class FleetBus:
                     self._samples.clear()
         if self._positions is not None:
             while (sample := self._positions.try_recv()) is not None:
-                self._heard_s = time.monotonic()
+                self._wanting_since_s = None
                 data = sample.payload.to_bytes()
                 if self.faults is None:
                     self._on_position(data)
@@ -177,17 +180,25 @@ class FleetBus:
         if self.faults is not None:
             for d in self.faults.due(time.monotonic()):
                 self._on_position(d)
-        if self._leader_alive and self._positions is not None:
-            now = time.monotonic()
-            if now - max(self._heard_s, self._subscribed_s, self._alive_since_s) > RESUBSCRIBE_S:
-                log.log(
-                    logging.INFO if self.resubscriptions else logging.WARNING,
-                    "leader %s alive but no position for %.1f s: subscribing again",
-                    self.leader_id,
-                    RESUBSCRIBE_S,
-                )
-                self.resubscriptions += 1
-                self._subscribe_positions()
+
+    def _resubscribe_if_unanswered(self, now: float) -> None:
+        """A position wanted for RESUBSCRIBE_S from a leader alive: subscribe again."""
+        if self._wanting_since_s is None:
+            self._wanting_since_s = now
+        if not self._leader_alive or self._positions is None:
+            return
+        if (
+            now - max(self._wanting_since_s, self._subscribed_s, self._alive_since_s)
+            > RESUBSCRIBE_S
+        ):
+            log.log(
+                logging.INFO if self.resubscriptions else logging.WARNING,
+                "leader %s alive but no position for %.1f s: subscribing again",
+                self.leader_id,
+                RESUBSCRIBE_S,
+            )
+            self.resubscriptions += 1
+            self._subscribe_positions()
 
     def _on_position(self, data: bytes) -> None:
         if len(data) != POSITION.size:
@@ -234,7 +245,9 @@ class FleetBus:
                 return s
             newest = self._latest
             passed = newest is not None and time_usec < newest.time_usec != HELLO_TIME_USEC
-            if passed or not self._leader_alive or (now := time.monotonic()) >= deadline:
+            now = time.monotonic()
+            self._resubscribe_if_unanswered(now)
+            if passed or not self._leader_alive or now >= deadline:
                 return None  # (a later step arrived: this one never will)
             if now < spin_until:
                 os.sched_yield()

@@ -52,14 +52,19 @@ def test_the_follower_gets_its_leaders_positions_by_time_stamp(buses):
 
 
 def test_a_leader_alive_but_silent_gets_subscribed_again(buses):
-    """Token there, no position for RESUBSCRIBE_S: the follower declares its subscriber
-    again, and the positions published afterwards still arrive."""
+    """Token there, a position wanted for RESUBSCRIBE_S and none heard: the follower
+    declares its subscriber again, and the positions published afterwards still arrive.
+    Silence while no position is wanted (a stalled stack) is no reason to."""
     leader, follower = buses
     assert _until(follower.poll_leader_heard, 10.0, lambda: leader.publish_hello(0.0, 0.0))
     time.sleep(0.2)
     follower.poll_leader_heard()  # take the hellos still queued: from here on, silence
     time.sleep(RESUBSCRIBE_S + 0.3)
     assert follower.leader_alive
+    assert follower.resubscriptions == 0  # nothing was wanted
+    assert follower.leader_sample(60_000, wait_s=0.5 * RESUBSCRIBE_S) is None
+    assert follower.resubscriptions == 0  # wanted, but not for long enough
+    assert follower.leader_sample(60_000, wait_s=0.5 * RESUBSCRIBE_S + 0.3) is None
     assert follower.resubscriptions == 1
     got = _until(
         lambda: follower.latest is not None and follower.latest.time_usec == 70_000,
