@@ -124,15 +124,42 @@ class GroundStation:
         )
         return None if ack is None else ack.result
 
-    def set_param(self, vessel_id: int, name: str, value: float) -> float | None:
-        """PARAM_SET; the value of the PARAM_VALUE that answers it, or None."""
-        self.send(
-            vessel_id,
-            self.codec.param_set_encode(
-                vessel_id, 1, name.encode(), value, mavlink.MAV_PARAM_TYPE_REAL32
-            ),
-        )
-        return self.wait_param(vessel_id, name)
+    def set_param(self, vessel_id: int, name: str, value: float, tries: int = 3) -> float | None:
+        """PARAM_SET, sent again when unanswered (as ground stations do); the value of the
+        PARAM_VALUE that answers it, or None."""
+        for _ in range(tries):
+            self.send(
+                vessel_id,
+                self.codec.param_set_encode(
+                    vessel_id, 1, name.encode(), value, mavlink.MAV_PARAM_TYPE_REAL32
+                ),
+            )
+            if (echoed := self.wait_param(vessel_id, name)) is not None:
+                return echoed
+        return None
+
+    def param_list(self, vessel_id: int, tries: int = 3) -> dict[int, mavlink.MAVLink_message]:
+        """PARAM_REQUEST_LIST, then the indices still missing after a 1-s silence asked
+        for one by one (PARAM_REQUEST_READ by index, as MAVProxy does): index -> PARAM_VALUE."""
+        values: dict[int, mavlink.MAVLink_message] = {}
+        count: int | None = None
+        self.send(vessel_id, self.codec.param_request_list_encode(vessel_id, 1))
+        for _ in range(tries):
+            while count is None or len(values) < count:
+                msg = self.wait_for(
+                    lambda m: m.get_type() == "PARAM_VALUE" and m.get_srcSystem() == vessel_id,
+                    1.0,
+                )
+                if msg is None:
+                    break
+                count = msg.param_count
+                values[msg.param_index] = msg
+            if count is None:
+                self.send(vessel_id, self.codec.param_request_list_encode(vessel_id, 1))
+                continue
+            for index in sorted(set(range(count)) - set(values)):
+                self.send(vessel_id, self.codec.param_request_read_encode(vessel_id, 1, b"", index))
+        return values
 
     def wait_param(self, vessel_id: int, name: str) -> float | None:
         """The value of the next PARAM_VALUE of `name`, or None within 2 s."""
@@ -258,15 +285,11 @@ def test_arm_and_modes_answered_and_followed(fleet: GroundStation):
 
 def test_parameter_protocol(fleet: GroundStation):
     fleet.wait_type(FOLLOWER, "HEARTBEAT", timeout_s=30.0)
-    fleet.send(FOLLOWER, fleet.codec.param_request_list_encode(FOLLOWER, 1))
-    values: dict[int, mavlink.MAVLink_message] = {}
-    count = None
-    deadline = time.monotonic() + 10.0
-    while (count is None or len(values) < count) and time.monotonic() < deadline:
-        msg = fleet.wait_type(FOLLOWER, "PARAM_VALUE")
-        count = msg.param_count
-        values[msg.param_index] = msg
-    assert count is not None and sorted(values) == list(range(count))
+    values = fleet.param_list(FOLLOWER)
+    assert values, "no PARAM_VALUE answered PARAM_REQUEST_LIST"
+    count = next(iter(values.values())).param_count
+    assert sorted(values) == list(range(count)), sorted(set(range(count)) - set(values))
+    assert all(m.param_count == count for m in values.values())
     names = {m.param_id: m.param_value for m in values.values()}
     assert names["FORM_RANGE_M"] == pytest.approx(2.0)
     assert names["FORM_BEAR_DEG"] == pytest.approx(-45.0)
