@@ -297,7 +297,7 @@ def test_only_signed_new_commands_are_taken_and_telemetry_is_signed(
             return gcs.read_param(LEADER, name)
 
         for attacker in (unsigned, wrong):
-            assert attacker.set_param(LEADER, name, 30.0) is None
+            assert attacker.set_param(LEADER, name, 30.0, tries=1) is None  # one attempt each
         assert timeout_s() == 5.0
         assert gcs.set_param(LEADER, name, 20.0) == 20.0
         real32 = mavlink.MAV_PARAM_TYPE_REAL32

@@ -160,12 +160,12 @@ def test_bad_input_to_the_simulator(sitl_stack: SitlStack):
             for data in packets:
                 attacker.sendto(data, (HOST, port))
                 time.sleep(0.005)
-        # a HEARTBEAT moves the link to this socket (as for a restarted autopilot):
-        # now the content checks apply; the real autopilot's next HEARTBEAT takes it back
-        attacker.sendto(heartbeat(victim), (HOST, port))
+        # a HEARTBEAT moves the link to this socket (as for a restarted autopilot): now
+        # the content checks apply; the real autopilot's next HEARTBEAT (1 Hz) takes it
+        # back, so each frame rides in one datagram behind a HEARTBEAT of its own
         for packets in bad_frames.values():
             for data in packets:
-                attacker.sendto(data, (HOST, port))
+                attacker.sendto(heartbeat(victim) + data, (HOST, port))
                 time.sleep(0.005)
         bad.update(bad_frames)
         at_attack = sim.progress()

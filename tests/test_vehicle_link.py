@@ -304,7 +304,7 @@ def test_parameter_protocol(fleet: GroundStation):
     assert fleet.set_param(FOLLOWER, "FORM_RANGE_M", 1e6) == pytest.approx(2.0)
     assert fleet.set_param(FOLLOWER, "FORM_RANGE_M", math.nan) == pytest.approx(2.0)
     assert fleet.set_param(FOLLOWER, "FORM_LEADER", 3.0) == LEADER
-    assert fleet.set_param(FOLLOWER, "NO_SUCH_PARAM", 1.0) is None
+    assert fleet.set_param(FOLLOWER, "NO_SUCH_PARAM", 1.0, tries=1) is None  # never answered
     assert any(
         vid == FOLLOWER and "unknown parameter 'NO_SUCH_PARAM'" in text for vid, text in fleet.texts
     ), fleet.texts
