@@ -11,11 +11,18 @@ HELLO_TIME_USEC), and a follower announces itself to the simulator only once one
 of its leader's samples came through: Zenoh propagates declarations
 asynchronously, and a sample published before the route exists is lost.
 
-A follower that has been waiting RESUBSCRIBE_S for a position of a leader that is alive
-(its token is there) declares its subscriber again (counted in `resubscriptions`): Zenoh
-was seen to leave one follower without positions after its leader came back from a
-freeze. Waiting counts from the first unanswered `leader_sample` call after the last
-sample heard, so a stack that is merely stalled (no steps asked for) never resubscribes.
+A follower that has been waiting SILENCE_S for a position of a leader that is alive (its
+token is there) says so once (a WARNING, counted in `silences`): the route has been lost
+under a live token. Waiting counts from the first unanswered `leader_sample` call after
+the last sample heard, so a stack that is merely stalled (no steps asked for) is silent.
+
+The transport is Zenoh's default one. Its low-latency transport
+(`transport/unicast/lowlatency`) was used until measured here (zenoh 1.10.2): after a
+leader frozen beyond its lease (SIGSTOP 3 s, lease 1 s), its token came back to every
+follower but one follower in 12 freezes never got a position again, even with its
+subscriber declared anew every second; 0 in 40 with the default transport, which also
+ran the SITL lockstep faster (7.3/7.0/6.5x against 5.8/5.6/5.6x real time, alternated).
+zenoh issue #1024 is a reconnection bug of the same transport.
 
 With `faults` set, the leader's samples go through a seeded
 `vehicle_sim.faults.FaultInjector` as they arrive (loss, duplication, reordering,
@@ -53,10 +60,7 @@ ZENOH_PORT_BASE = 7447
 POSITION = struct.Struct("<Qdd")
 HISTORY = 512  # leader samples kept, by time_usec
 HELLO_TIME_USEC = 2**64 - 1  # time stamp of the samples sent before the first step
-# Leader alive (token) but none of its positions for this long: declare the subscriber
-# again. Seen with Zenoh 1.10.2: after a leader frozen beyond the lease (SIGSTOP 3 s),
-# its token came back to every follower but one follower never got a position again.
-RESUBSCRIBE_S = 1.0
+SILENCE_S = 1.0  # a position wanted this long from a leader alive: warn (see above)
 
 
 def position_key(vessel_id: int) -> str:
@@ -73,7 +77,6 @@ class BusConfig:
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
     lease_ms: int = 1000  # how soon a frozen peer is declared gone
-    low_latency: bool = True  # Zenoh's low-latency transport: no batching, no QoS lanes
     faults: LinkFaults | None = None  # injected on the leader's samples as they arrive
     spin_s: float = 0.0  # lockstep waits for a sample poll this long before sleeping
 
@@ -95,10 +98,7 @@ def _config(cfg: BusConfig) -> zenoh.Config:
     conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
     conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
     conf.insert_json5("transport/link/tx/lease", str(cfg.lease_ms))
-    if cfg.low_latency:  # measured: about a third less CPU per sample at one sample per step
-        conf.insert_json5("transport/unicast/lowlatency", "true")
-        conf.insert_json5("transport/unicast/qos/enabled", "false")
-    return conf
+    return conf  # the default transport, not the low-latency one (see the module's text)
 
 
 def open_session(cfg: BusConfig) -> zenoh.Session:
@@ -136,27 +136,19 @@ class FleetBus:
         self.session = open_session(cfg)
         self._publisher = self.session.declare_publisher(position_key(vessel_id))
         self._token = self.session.liveliness().declare_token(alive_key(vessel_id))
-        self._positions: zenoh.Subscriber | None = None
+        self._positions = None
         self._alive = None
-        self.resubscriptions = 0
-        self._subscribed_s = self._alive_since_s = time.monotonic()
+        self.silences = 0
+        self._alive_since_s = time.monotonic()
         self._wanting_since_s: float | None = None  # since when a position is wanted, unheard
+        self._silence_told = False
         if leader_id is not None:
-            self._subscribe_positions()
+            self._positions = self.session.declare_subscriber(
+                position_key(leader_id), zenoh.handlers.RingChannel(HISTORY)
+            )
             self._alive = self.session.liveliness().declare_subscriber(
                 alive_key(leader_id), zenoh.handlers.RingChannel(64), history=True
             )
-
-    def _subscribe_positions(self) -> None:
-        """(Re)declare the subscriber of the leader's positions."""
-        assert self.leader_id is not None
-        if self._positions is not None:
-            with contextlib.suppress(zenoh.ZError):
-                self._positions.undeclare()
-        self._positions = self.session.declare_subscriber(
-            position_key(self.leader_id), zenoh.handlers.RingChannel(HISTORY)
-        )
-        self._subscribed_s = time.monotonic()
 
     def _drain(self) -> None:
         if self._alive is not None:
@@ -170,7 +162,9 @@ class FleetBus:
                     self._samples.clear()
         if self._positions is not None:
             while (sample := self._positions.try_recv()) is not None:
-                self._wanting_since_s = None
+                if self._silence_told:
+                    log.info("leader %s: positions again", self.leader_id)
+                self._wanting_since_s, self._silence_told = None, False
                 data = sample.payload.to_bytes()
                 if self.faults is None:
                     self._on_position(data)
@@ -181,24 +175,19 @@ class FleetBus:
             for d in self.faults.due(time.monotonic()):
                 self._on_position(d)
 
-    def _resubscribe_if_unanswered(self, now: float) -> None:
-        """A position wanted for RESUBSCRIBE_S from a leader alive: subscribe again."""
+    def _note_silence(self, now: float) -> None:
+        """A position wanted for SILENCE_S from a leader alive: say so, once per silence."""
         if self._wanting_since_s is None:
             self._wanting_since_s = now
-        if not self._leader_alive or self._positions is None:
-            return
-        if (
-            now - max(self._wanting_since_s, self._subscribed_s, self._alive_since_s)
-            > RESUBSCRIBE_S
-        ):
-            log.log(
-                logging.INFO if self.resubscriptions else logging.WARNING,
-                "leader %s alive but no position for %.1f s: subscribing again",
+        silent_s = now - max(self._wanting_since_s, self._alive_since_s)
+        if self._leader_alive and not self._silence_told and silent_s > SILENCE_S:
+            self._silence_told = True
+            self.silences += 1
+            log.warning(
+                "leader %s alive but none of its positions for %.1f s (a lost route?)",
                 self.leader_id,
-                RESUBSCRIBE_S,
+                silent_s,
             )
-            self.resubscriptions += 1
-            self._subscribe_positions()
 
     def _on_position(self, data: bytes) -> None:
         if len(data) != POSITION.size:
@@ -246,7 +235,7 @@ class FleetBus:
             newest = self._latest
             passed = newest is not None and time_usec < newest.time_usec != HELLO_TIME_USEC
             now = time.monotonic()
-            self._resubscribe_if_unanswered(now)
+            self._note_silence(now)
             if passed or not self._leader_alive or now >= deadline:
                 return None  # (a later step arrived: this one never will)
             if now < spin_until:

@@ -187,7 +187,7 @@ def _main(argv: list[str] | None) -> int:
             "vessel %d down after %d steps: %d resets, %d failsafes, %d stale measurements, "
             "%d repeated and %d late states, "
             "%d ground-station failsafes; simulator link rejected %s; ground link ignored %s; "
-            "requests refused %s; measurement faults injected %s; %d Zenoh resubscriptions",
+            "requests refused %s; measurement faults injected %s; %d leader silences",
             args.id,
             autopilot.steps,
             autopilot.resets,
@@ -200,7 +200,7 @@ def _main(argv: list[str] | None) -> int:
             ground.stats.rejected,
             autopilot.refused,
             dict(bus.faults.counts) if bus.faults is not None else {},
-            bus.resubscriptions,
+            bus.silences,
         )
     return 0
 

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable, Iterator
 
 import pytest
 from sitl_helpers import free_port_block
 
-from autopilot.bus import RESUBSCRIBE_S, BusConfig, FleetBus
+from autopilot.bus import SILENCE_S, BusConfig, FleetBus
 
 LEADER, FOLLOWER = 5, 1
 
@@ -48,30 +49,38 @@ def test_the_follower_gets_its_leaders_positions_by_time_stamp(buses):
     assert sample is not None
     assert (sample.time_usec, sample.north_m, sample.east_m) == (30_000, 4.0, -6.0)
     assert follower.leader_sample(99_000, wait_s=0.05) is None  # never published
-    assert follower.resubscriptions == 0
+    assert follower.silences == 0
 
 
-def test_a_leader_alive_but_silent_gets_subscribed_again(buses):
-    """Token there, a position wanted for RESUBSCRIBE_S and none heard: the follower
-    declares its subscriber again, and the positions published afterwards still arrive.
-    Silence while no position is wanted (a stalled stack) is no reason to."""
+def test_a_leader_alive_but_silent_is_reported_once(buses, caplog):
+    """Token there, a position wanted for SILENCE_S and none heard: one warning (counted),
+    not one per call; silence while no position is wanted (a stalled stack) is no news;
+    the next position ends the silence, and a later one can be reported again."""
     leader, follower = buses
     assert _until(follower.poll_leader_heard, 10.0, lambda: leader.publish_hello(0.0, 0.0))
     time.sleep(0.2)
     follower.poll_leader_heard()  # take the hellos still queued: from here on, silence
-    time.sleep(RESUBSCRIBE_S + 0.3)
+    time.sleep(SILENCE_S + 0.3)
     assert follower.leader_alive
-    assert follower.resubscriptions == 0  # nothing was wanted
-    assert follower.leader_sample(60_000, wait_s=0.5 * RESUBSCRIBE_S) is None
-    assert follower.resubscriptions == 0  # wanted, but not for long enough
-    assert follower.leader_sample(60_000, wait_s=0.5 * RESUBSCRIBE_S + 0.3) is None
-    assert follower.resubscriptions == 1
-    got = _until(
-        lambda: follower.latest is not None and follower.latest.time_usec == 70_000,
-        10.0,
-        lambda: leader.publish_position(70_000, 7.0, 0.0),
-    )
-    assert got, "no position after the resubscription"
+    assert follower.silences == 0  # nothing was wanted
+    assert follower.leader_sample(60_000, wait_s=0.5 * SILENCE_S) is None
+    assert follower.silences == 0  # wanted, but not for long enough
+    with caplog.at_level(logging.INFO, logger="asv-autopilot.bus"):
+        for _ in range(3):
+            assert follower.leader_sample(60_000, wait_s=0.5 * SILENCE_S + 0.1) is None
+        assert follower.silences == 1
+        got = _until(
+            lambda: follower.latest is not None and follower.latest.time_usec == 70_000,
+            10.0,
+            lambda: leader.publish_position(70_000, 7.0, 0.0),
+        )
+        assert got
+        assert follower.leader_sample(70_000, wait_s=0.0) is not None
+    said = [r.getMessage() for r in caplog.records]
+    assert sum("alive but none of its positions" in m for m in said) == 1, said
+    assert sum("positions again" in m for m in said) == 1, said
+    assert follower.leader_sample(80_000, wait_s=SILENCE_S + 0.3) is None
+    assert follower.silences == 2
 
 
 def test_a_closed_leader_is_gone(buses):
