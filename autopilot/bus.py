@@ -12,8 +12,8 @@ of its leader's samples came through: Zenoh propagates declarations
 asynchronously, and a sample published before the route exists is lost.
 
 A follower that has been waiting SILENCE_S for a position of a leader that is alive (its
-token is there) says so once (a WARNING, counted in `silences`): the route has been lost
-under a live token. Waiting counts from the first unanswered `leader_sample` call after
+token is there) says so once (a WARNING, counted in `silences`): most likely a route
+lost under a live token. Waiting counts from the first unanswered `leader_sample` call after
 the last sample heard, so a stack that is merely stalled (no steps asked for) is silent.
 
 The transport is Zenoh's default one. Its low-latency transport
@@ -136,7 +136,7 @@ class FleetBus:
         self.session = open_session(cfg)
         self._publisher = self.session.declare_publisher(position_key(vessel_id))
         self._token = self.session.liveliness().declare_token(alive_key(vessel_id))
-        self._positions = None
+        self._positions: zenoh.Subscriber | None = None
         self._alive = None
         self.silences = 0
         self._alive_since_s = time.monotonic()

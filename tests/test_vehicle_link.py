@@ -157,6 +157,8 @@ class GroundStation:
             if count is None:
                 self.send(vessel_id, self.codec.param_request_list_encode(vessel_id, 1))
                 continue
+            if len(values) >= count:
+                break
             for index in sorted(set(range(count)) - set(values)):
                 self.send(vessel_id, self.codec.param_request_read_encode(vessel_id, 1, b"", index))
         return values
@@ -316,11 +318,14 @@ def test_parameter_protocol(fleet: GroundStation):
     for vid in (LEADER, FOLLOWER):
         assert fleet.command(vid, arm, 1.0) == mavlink.MAV_RESULT_ACCEPTED
 
+    # settled: 20 range samples in a row (≈ 2 s of wall time, 8 s simulated) within 0.5 m
+    # (a single sample can catch the overshoot of the 2 → 4 m step: seen at 4.50 m)
     deadline = time.monotonic() + 60.0
-    while time.monotonic() < deadline and abs(_range_m(fleet) - 4.0) > 0.5:
-        pass
-    final = _range_m(fleet)
-    assert abs(final - 4.0) <= 0.5, f"range {final:.2f} m, commanded 4 m"
+    in_a_row, ranges = 0, []
+    while time.monotonic() < deadline and in_a_row < 20:
+        ranges.append(_range_m(fleet))
+        in_a_row = in_a_row + 1 if abs(ranges[-1] - 4.0) <= 0.5 else 0
+    assert in_a_row == 20, f"commanded 4 m; last ranges {[round(r, 2) for r in ranges[-25:]]}"
 
 
 def test_ground_station_lost_holds(fleet: GroundStation):
