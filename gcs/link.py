@@ -28,11 +28,11 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from types import TracebackType
 
 from autopilot.link import GCS_ADDRESS
 from autopilot.modes import Mode
 from gcs.fleet_view import ParamTable, VehicleView, changes, text_field, updated
+from vehicle_sim.closable import Closable
 from vehicle_sim.errors import ConfigError
 from vehicle_sim.signing import LinkSigning
 from vehicle_sim.sim_link import MAX_DATAGRAM, bind_udp
@@ -222,7 +222,7 @@ class ParamListRequest(Request):
         return Outcome(True, f"{self.label}: {params.count} received")
 
 
-class GcsLink:
+class GcsLink(Closable):
     """The ground station's socket, its view of every vehicle and its pending requests."""
 
     def __init__(
@@ -266,17 +266,6 @@ class GcsLink:
     def close(self) -> None:
         self.sock.close()
         self._tlog.close()
-
-    def __enter__(self) -> GcsLink:
-        return self
-
-    def __exit__(
-        self,
-        kind: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     def submit(self, request: Request) -> Request:
         """Send `request` now; its outcome comes out of a later `poll()`."""

@@ -37,11 +37,11 @@ import math
 import time
 import uuid
 from pathlib import Path
-from types import TracebackType
 
 import numpy as np
 
 from gcs.fleet_view import text_field
+from vehicle_sim.closable import Closable
 from vehicle_sim.interrupts import interrupts_deferred
 from vehicle_sim.recording import FormationRecorder
 from vehicle_sim.scenario import Scenario
@@ -62,7 +62,7 @@ _COMMANDS = ("FORM_RANGE_M", "FORM_BEAR_DEG")  # [ρ_c m, λ_c deg]: the column 
 _TIMED = ("NAMED_VALUE_FLOAT", "LOCAL_POSITION_NED", "ATTITUDE", "GLOBAL_POSITION_INT")
 
 
-class TelemetryRecording:
+class TelemetryRecording(Closable):
     """The followers' telemetry of one run of `scenario` into the Rerun file `path`, under
     `recording_id` (the simulator's, for `rerun rrd merge`; default a new UUID).
 
@@ -181,14 +181,3 @@ class TelemetryRecording:
             self.flush()
         finally:
             self.recorder.close()
-
-    def __enter__(self) -> TelemetryRecording:
-        return self
-
-    def __exit__(
-        self,
-        kind: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()

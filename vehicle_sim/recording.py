@@ -54,7 +54,6 @@ import uuid
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from types import TracebackType
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -62,6 +61,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from autopilot.los import formation_point, los_measurement
+from vehicle_sim.closable import Closable
 from vehicle_sim.errors import ConfigError
 from vehicle_sim.model import FloatArray
 from vehicle_sim.rerun_cli import RRD_NAME, rerun_executable
@@ -185,7 +185,7 @@ def viewer_command(port: int) -> list[str]:
     return [exe, "--bind", VIEWER_HOST, "--port", str(port), "--expect-data-soon"]
 
 
-class FormationRecorder:
+class FormationRecorder(Closable):
     """Writes one run's recording to `path` (None: no file) and, with `spawn`, streams
     it to a Rerun viewer on 127.0.0.1 (the one listening on `config.viewer_port`, or a
     new one, started detached so that it stays open after the run). A viewer that
@@ -602,17 +602,6 @@ class FormationRecorder:
                 self._viewer.disconnect()
         if self._viewer_proc is not None:
             self._viewer_proc.poll()  # reaped if it has exited; a live viewer stays open
-
-    def __enter__(self) -> FormationRecorder:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
 
 def add_recording_options(p: argparse.ArgumentParser) -> None:
