@@ -23,6 +23,7 @@ from vehicle_sim.cli_common import (
     positive_float,
     run_main,
     scenario_from_args,
+    spin_seconds,
     udp_address,
 )
 from vehicle_sim.errors import ConfigError
@@ -141,7 +142,7 @@ def _main(argv: list[str] | None) -> int:
         signing_key,
     )
     faults = LinkFaults.parse(args.zenoh_faults, args.fault_seed)
-    spin_s = 0.0 if args.realtime else args.spin_ms / 1000.0
+    spin_s = spin_seconds(args)
     bus = FleetBus(
         args.id,
         spec.leader,

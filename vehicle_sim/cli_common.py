@@ -115,6 +115,11 @@ def add_spin_option(p: argparse.ArgumentParser) -> None:
     )
 
 
+def spin_seconds(args: argparse.Namespace) -> float:
+    """The polling window of --spin-ms in s: none in real time (`--realtime`)."""
+    return 0.0 if args.realtime else args.spin_ms / 1000.0
+
+
 def add_scenario_options(
     p: argparse.ArgumentParser, *, duration: bool = True, laws: bool = True
 ) -> None:

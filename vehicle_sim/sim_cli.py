@@ -21,6 +21,7 @@ from vehicle_sim.cli_common import (
     positive_float,
     run_main,
     scenario_from_args,
+    spin_seconds,
 )
 from vehicle_sim.faults import LinkFaults
 from vehicle_sim.recording import add_recording_options, recorder_from_args
@@ -91,7 +92,7 @@ def _main(argv: list[str] | None) -> int:
     )
     ids = [v.id for v in scenario.vessels]
     faults = LinkFaults.parse(args.link_faults, args.fault_seed)
-    spin_s = 0.0 if args.realtime else args.spin_ms / 1000.0
+    spin_s = spin_seconds(args)
     link = SimLink(args.host, args.port_base, ids, scenario.limits, faults, spin_s)
     recorder = recorder_from_args(args, scenario, out)
     trajectories = TrajectoryWriter(out / "trajectories.csv", np.array(ids))
