@@ -142,3 +142,6 @@ class LeaderGains:
     heading_kp: float = 4.0  # N·m per rad
     heading_kd: float = 6.0  # N·m per rad/s
     heading_ki: float = 0.3  # N·m per rad·s
+    # PathEnd.STOP: speed reference k_stop·(distance to the last waypoint), 1/s (a leader
+    # arriving at 0.3 m/s brakes over the last 1.5 m)
+    stop_gain_1_s: float = 0.2

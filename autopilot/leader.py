@@ -7,10 +7,18 @@ Every path starts at the leader's initial position and heading χ0 (so it starts
 its path) and is a curve c(a) in NED, a being the path parameter; the leader tracks
 the closest point by one Gauss-Newton step per control step and steers to
 ψ_ref = χ(a) − atan(e/Δ), e its cross-track error to starboard, Δ the lookahead.
+
+The speed reference is the path's speed, or on a waypoint path the speed of the leg the
+closest point lies on. A waypoint path ends either straight on (`PathEnd.CONTINUE`: the
+last leg extended, at its speed) or at rest at the last waypoint (`PathEnd.STOP`): the
+speed reference becomes min(U_leg, k_stop·d), d the along-path distance still to go
+(negative past the last waypoint), so the leader brakes over the last U_leg/k_stop metres
+and then holds the point against the disturbance.
 """
 
 from __future__ import annotations
 
+import enum
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -21,7 +29,7 @@ from numba import njit
 
 from autopilot.gains import LeaderGains
 from autopilot.los import wrap
-from vehicle_sim.model import ActuatorLimits, FloatArray, VesselModel, damping
+from vehicle_sim.model import ActuatorLimits, FloatArray, ModelParams, VesselModel, hull_force
 
 
 @dataclass(frozen=True)
@@ -48,12 +56,34 @@ class CirclePath:
     radius_m: float
 
 
+class PathEnd(enum.Enum):
+    """What a waypoint path does after its last waypoint."""
+
+    CONTINUE = "continue"  # straight on along the last leg, at its speed
+    STOP = "stop"  # come to rest at the last waypoint and hold it
+
+
 @dataclass(frozen=True)
 class WaypointPath:
-    """Polyline from the start position through NED waypoints, then straight on."""
+    """Polyline from the start position through NED waypoints.
+
+    Leg k runs from the previous point (the start position for k = 0) to waypoints_ne[k]
+    at leg_speeds_m_s[k] (empty: speed_m_s on every leg); after the last waypoint, `end`.
+    """
 
     speed_m_s: float
     waypoints_ne: tuple[tuple[float, float], ...]
+    leg_speeds_m_s: tuple[float, ...] = ()
+    end: PathEnd = PathEnd.CONTINUE
+
+    def __post_init__(self) -> None:
+        if self.leg_speeds_m_s and len(self.leg_speeds_m_s) != len(self.waypoints_ne):
+            raise ValueError("leg_speeds_m_s needs one speed per waypoint (or none)")
+
+    @property
+    def leg_speeds(self) -> tuple[float, ...]:
+        """The speed of every leg, m/s."""
+        return self.leg_speeds_m_s or (self.speed_m_s,) * len(self.waypoints_ne)
 
 
 Path = LinePath | SinePath | CirclePath | WaypointPath
@@ -73,7 +103,7 @@ class PathGeometry:
         self.t0 = np.stack((np.cos(chi0), np.sin(chi0)), axis=1)  # along the initial heading
         self.n0 = np.stack((-np.sin(chi0), np.cos(chi0)), axis=1)  # to starboard
         self.kind = np.zeros(n, dtype=np.int64)
-        self.speed = np.array([path.speed_m_s for path in self.paths], dtype=float)
+        self.stop = np.zeros(n, dtype=np.bool_)  # waypoints with PathEnd.STOP
         self.shape = np.zeros((n, 2))  # sine: (amplitude, wavelength); circle: (radius, 0)
         # waypoints: the polyline from p0 through the waypoints, padded to the longest one
         segments = max(
@@ -83,6 +113,9 @@ class PathGeometry:
         self.points = np.zeros((n, segments + 1, 2))
         self.seg_dir = np.zeros((n, segments, 2))
         self.cum = np.zeros((n, segments + 1))
+        # the speed of every leg (one leg for line, sine and circle), padded with the last
+        self.leg_speed = np.array([[path.speed_m_s] * segments for path in self.paths])
+        self.leg_speed = self.leg_speed.reshape(n, segments)
         for k, path in enumerate(self.paths):
             if isinstance(path, SinePath):
                 self.kind[k] = _SINE
@@ -100,6 +133,9 @@ class PathGeometry:
                 self.points[k, : w + 1] = pts
                 self.seg_dir[k, :w] = seg / length[:, None]
                 self.cum[k, 1 : w + 1] = np.cumsum(length)
+                self.leg_speed[k, :w] = path.leg_speeds
+                self.leg_speed[k, w:] = path.leg_speeds[-1]
+                self.stop[k] = path.end is PathEnd.STOP
             else:
                 self.kind[k] = _LINE
 
@@ -108,7 +144,8 @@ class LeaderKernel(NamedTuple):
     """The constants of L leaders' autopilots, as the compiled step takes them."""
 
     kind: FloatArray  # (L,) _LINE, _SINE, _CIRCLE or _WAYPOINTS
-    speed: FloatArray  # (L,) path speed U, m/s
+    leg_speed: FloatArray  # (L, W) path speed U of each leg, m/s
+    stop: FloatArray  # (L,) bool: come to rest at the end of the waypoints
     shape: FloatArray  # (L, 2)
     p0: FloatArray  # (L, 2)
     t0: FloatArray  # (L, 2)
@@ -117,8 +154,9 @@ class LeaderKernel(NamedTuple):
     points: FloatArray  # (L, W + 1, 2)
     seg_dir: FloatArray  # (L, W, 2)
     cum: FloatArray  # (L, W + 1)
-    feedforward: FloatArray  # (L,) d11(U)·U, N
+    params: ModelParams  # the hull, for the feed-forward d11(U)·U
     lookahead: float
+    stop_gain: float  # k_stop, 1/s
     surge_kp: float
     surge_ki: float
     heading_kp: float
@@ -127,6 +165,28 @@ class LeaderKernel(NamedTuple):
     tau_u_min: float
     tau_u_max: float
     tau_r_max: float
+
+
+@njit(cache=True)
+def _leg(k: LeaderKernel, i: int, a: float) -> int:
+    """The leg of leader i's path at parameter a (0 but on a waypoint path)."""
+    if k.kind[i] != _WAYPOINTS:
+        return 0
+    last = k.segments[i] - 1
+    seg = 0
+    for j in range(1, last + 1):
+        if a >= k.cum[i, j]:
+            seg += 1
+    return min(seg, last)
+
+
+@njit(cache=True)
+def _speed_ref(k: LeaderKernel, i: int, a: float) -> float:
+    """U at parameter a: the leg's speed; with PathEnd.STOP at most k_stop·(distance to go)."""
+    speed = k.leg_speed[i, _leg(k, i, a)]
+    if k.stop[i]:
+        speed = min(speed, k.stop_gain * (k.cum[i, k.segments[i]] - a))
+    return speed
 
 
 @njit(cache=True)
@@ -155,12 +215,7 @@ def _point_and_tangent(k: LeaderKernel, i: int, a: float) -> tuple[float, float,
             c * t0y + s * n0y,
         )
     if kind == _WAYPOINTS:  # arc-length parameter, linear beyond the last point
-        last = k.segments[i] - 1
-        seg = 0
-        for j in range(1, last + 1):
-            if a >= k.cum[i, j]:
-                seg += 1
-        seg = min(seg, last)
+        seg = _leg(k, i, a)
         dx, dy = k.seg_dir[i, seg, 0], k.seg_dir[i, seg, 1]
         along = a - k.cum[i, seg]
         return k.points[i, seg, 0] + along * dx, k.points[i, seg, 1] + along * dy, dx, dy
@@ -193,8 +248,10 @@ def leader_kernel(
         e = -math.sin(chi) * (position_ne[i, 0] - px) + math.cos(chi) * (position_ne[i, 1] - py)
         ref = chi - math.atan(e / k.lookahead)
         heading_err = wrap(ref - psi[i])
-        speed_err = k.speed[i] - nu[i, 0]
-        c0 = k.feedforward[i] + k.surge_kp * speed_err + k.surge_ki * surge_integral[i]
+        speed = _speed_ref(k, i, a)
+        speed_err = speed - nu[i, 0]
+        feedforward = hull_force(k.params, max(speed, 0.0), 0.0, 0.0)[0]  # drag d11(U)·U
+        c0 = feedforward + k.surge_kp * speed_err + k.surge_ki * surge_integral[i]
         c1 = (
             k.heading_kp * heading_err
             - k.heading_kd * nu[i, 2]
@@ -230,8 +287,9 @@ class LeaderOutput:
 
 
 class LeaderAutopilot:
-    """LOS path following, ψ_ref = χ(a) − atan(e/Δ), a PI surge law with the feed-forward
-    d11(U)·U and a PID heading law, of the L leaders of `geometry`."""
+    """LOS path following, ψ_ref = χ(a) − atan(e/Δ), a PI surge law on the speed reference
+    U(a) with the feed-forward d11(U)·U and a PID heading law, of the L leaders of
+    `geometry`."""
 
     def __init__(
         self,
@@ -243,13 +301,10 @@ class LeaderAutopilot:
         self.geometry = geometry
         self.gains = gains
         self.limits = limits
-        speed = geometry.speed
-        nu = np.zeros((len(speed), 3))
-        nu[:, 0] = speed
-        d11 = damping(model, nu)[0]
         self.kernel = LeaderKernel(
             kind=geometry.kind,
-            speed=speed,
+            leg_speed=geometry.leg_speed,
+            stop=geometry.stop,
             shape=geometry.shape,
             p0=geometry.p0,
             t0=geometry.t0,
@@ -258,8 +313,9 @@ class LeaderAutopilot:
             points=geometry.points,
             seg_dir=geometry.seg_dir,
             cum=geometry.cum,
-            feedforward=d11 * speed,  # drag at the path speed
+            params=model.params,
             lookahead=gains.lookahead_m,
+            stop_gain=gains.stop_gain_1_s,
             surge_kp=gains.surge_kp,
             surge_ki=gains.surge_ki,
             heading_kp=gains.heading_kp,

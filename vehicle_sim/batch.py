@@ -40,7 +40,7 @@ from vehicle_sim.cli_common import output_dir
 from vehicle_sim.dynamics import STATE_DIM
 from vehicle_sim.errors import ConfigError
 from vehicle_sim.inprocess import ClosedLoop, MeasurementNoise, Records, RunSpec
-from vehicle_sim.metrics import STEADY_FRACTION, TRANSIENT_S
+from vehicle_sim.metrics import STEADY_FRACTION, TRANSIENT_S, converged
 from vehicle_sim.model import DisturbanceVariant, FloatArray
 from vehicle_sim.scenario import Scenario
 
@@ -208,6 +208,9 @@ class BatchMetrics:
     steady_lambda_err_rms_deg: FloatArray
     steady_abs_r_max_rad_s: FloatArray
     saturated_fraction_after_10s: FloatArray
+    steady_net_turn_rev: FloatArray
+    steady_leader_net_turn_rev: FloatArray
+    converged: FloatArray  # (B, F) bool
 
 
 @dataclass(frozen=True)
@@ -236,6 +239,8 @@ class _Accumulator:
         self.sums = np.zeros((3, f))  # squared position, ρ and λ errors over the steady steps
         self.r_max = np.full(f, -np.inf)
         self.saturated = np.zeros(f)
+        self.turn = np.zeros(len(loop.x))  # Σ wrap(Δψ) over the steady window, every vessel
+        self.last_psi: FloatArray | None = None  # every vessel's ψ at the step before a chunk
 
     def add(self, k0: int, rec: Records, steps: int) -> None:
         states, tau = rec.states[:steps], rec.tau[:steps]
@@ -254,6 +259,15 @@ class _Accumulator:
             )
         )
         steady = self.steady[k0 : k0 + c]
+        psi = states[:, :, 2]
+        if self.last_psi is not None:
+            psi = np.concatenate((self.last_psi[None], psi))
+        # the steps k whose Δψ = ψ_k − ψ_{k−1} this chunk gives, counted if k and k − 1 are
+        # both steady (k − 1 may be the last step of the previous chunk)
+        ks = np.arange(k0 + 1 - (len(psi) - c), k0 + c)
+        both = self.steady[ks] & self.steady[ks - 1]
+        self.turn += np.sum(wrap_angle(np.diff(psi, axis=0))[both], axis=0)
+        self.last_psi = states[c - 1, :, 2]
         if steady.any():
             self.sums += np.sum(np.square(err[:, steady]), axis=1)
             self.r_max = np.maximum(self.r_max, np.max(np.abs(follower[steady, :, 5]), axis=0))
@@ -268,9 +282,15 @@ class _Accumulator:
 
     def metrics(self, runs: int) -> BatchMetrics:
         rms = np.sqrt(self.sums / np.count_nonzero(self.steady))
+        saturated = self.saturated / np.count_nonzero(self.late)
+        turn = self.turn[self.follower_rows] / (2.0 * np.pi)
+        leader_turn = self.turn[self.leader_of] / (2.0 * np.pi)
+        verdict = np.array(
+            [converged(*x) for x in zip(rms[0], saturated, turn, leader_turn, strict=True)]
+        )
+        columns = (rms[0], rms[1], np.degrees(rms[2]), self.r_max, saturated, turn, leader_turn)
         return BatchMetrics(
-            *(x.reshape(runs, -1) for x in (rms[0], rms[1], np.degrees(rms[2]), self.r_max)),
-            (self.saturated / np.count_nonzero(self.late)).reshape(runs, -1),
+            *(x.reshape(runs, -1) for x in columns), verdict.reshape(runs, -1).astype(bool)
         )
 
 
@@ -321,6 +341,7 @@ class FollowerSummary:
     max_m: float
     worst_run: int
     non_finite_runs: int  # runs whose error is not a number (diverged); left out above
+    not_converged_runs: int  # runs in which it did not converge (metrics.converged)
 
 
 def summarise(result: BatchResult) -> tuple[FollowerSummary, ...]:
@@ -334,7 +355,16 @@ def summarise(result: BatchResult) -> tuple[FollowerSummary, ...]:
             (np.mean(x), np.median(x), np.percentile(x, 95), np.max(x)) if x.size else (np.nan,) * 4
         )
         worst = int(np.flatnonzero(finite)[np.argmax(x)]) if x.size else -1
-        out.append(FollowerSummary(fid, kind, *map(float, stats), worst, int(np.sum(~finite))))
+        out.append(
+            FollowerSummary(
+                fid,
+                kind,
+                *map(float, stats),
+                worst,
+                int(np.sum(~finite)),
+                int(np.sum(~result.metrics.converged[:, j])),
+            )
+        )
     return tuple(out)
 
 
@@ -351,7 +381,9 @@ def write_runs_csv(path: Path, result: BatchResult) -> None:
         w = csv.writer(fh)
         w.writerow(header)
         for b, v in enumerate(result.variants):
-            metrics = [f"{c[b, j]:.9g}" for j in range(len(result.follower_ids)) for c in columns]
+            metrics = [
+                f"{float(c[b, j]):.9g}" for j in range(len(result.follower_ids)) for c in columns
+            ]
             w.writerow([v.index, *(f"{x:.9g}" for _, x in v.values), *metrics])
 
 
@@ -359,13 +391,21 @@ def summary_lines(result: BatchResult) -> list[str]:
     lines = [
         f"steady position error (m RMS) over {len(result.variants)} runs",
         f"{'follower':22s} {'mean':>9s} {'median':>9s} {'p95':>9s} {'max':>9s}"
-        f" {'worst run':>10s} {'diverged':>9s}",
+        f" {'worst run':>10s} {'diverged':>9s} {'not converged':>14s}",
     ]
-    for s in summarise(result):
+    summaries = summarise(result)
+    for s in summaries:
         lines.append(
             f"{'F' + str(s.id) + ' (' + s.controller + ')':22s} {s.mean_m:9.4f} {s.median_m:9.4f}"
             f" {s.p95_m:9.4f} {s.max_m:9.4f} {s.worst_run:10d} {s.non_finite_runs:9d}"
+            f" {s.not_converged_runs:14d}"
         )
+    runs = int(np.sum(~np.all(result.metrics.converged, axis=1)))
+    lines.append(
+        f"not converged (metrics.converged: spin, saturation or error): "
+        f"{sum(s.not_converged_runs for s in summaries)} follower-runs, in {runs} of "
+        f"{len(result.variants)} runs"
+    )
     return lines
 
 

@@ -125,8 +125,19 @@ def _main(argv: list[str] | None) -> int:
             f"  F{m.id} ({m.controller}) -> L{m.leader}: steady position error "
             f"{m.steady_pos_err_rms_m:.3f} m RMS, tau_u after 10 s "
             f"[{m.tau_u_range_after_10s_n[0]:.2f}, {m.tau_u_range_after_10s_n[1]:.2f}] N, "
-            f"tau_r [{m.tau_r_range_after_10s_nm[0]:.2f}, {m.tau_r_range_after_10s_nm[1]:.2f}] N·m"
+            f"tau_r [{m.tau_r_range_after_10s_nm[0]:.2f}, {m.tau_r_range_after_10s_nm[1]:.2f}]"
+            " N·m, "
+            f"steady max |r| {m.steady_abs_r_max_rad_s:.3f} rad/s, turned "
+            f"{m.steady_net_turn_rev:+.2f} rev (leader {m.steady_leader_net_turn_rev:+.2f}), "
+            f"saturated {m.saturated_fraction_after_10s:.0%}"
+            f"{'' if m.converged else ', NOT CONVERGED'}"
         )
+    failed = [f"F{m.id}" for m in metrics if not m.converged]
+    print(
+        f"  not converged (spin, saturation or error; README 'Convergence'): {', '.join(failed)}"
+        if failed
+        else f"  all {len(metrics)} followers converged"
+    )
     return 0
 
 

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from autopilot.leader import CirclePath, LinePath, Path, SinePath, WaypointPath
+from autopilot.leader import CirclePath, LinePath, Path, PathEnd, SinePath, WaypointPath
 from vehicle_sim.errors import ConfigError
 from vehicle_sim.model import ActuatorLimits, Perturbations, VesselModel, model_by_name
 
@@ -245,7 +245,8 @@ class _Parser:
             for key in ("range_m", "bearing_deg", "controller"):
                 if key in doc:
                     raise self.fail(where, f"{key} is for followers; this vessel has no leader")
-            return VesselSpec(vid, north, east, yaw, path=self.path(doc["path"], where))
+            path = self.path(doc["path"], where, (north, east))
+            return VesselSpec(vid, north, east, yaw, path=path)
         if isinstance(leader, bool) or not isinstance(leader, int):
             raise self.fail(where, f"leader must be a vessel id, got {leader!r}")
         if "path" in doc:
@@ -261,7 +262,7 @@ class _Parser:
             raise self.fail(where, str(exc)) from None
         return VesselSpec(vid, north, east, yaw, leader, range_m, bearing, kind)
 
-    def path(self, doc: Any, where: str) -> Path:
+    def path(self, doc: Any, where: str, start_ne: tuple[float, float]) -> Path:
         where = f"{where} path"
         if not isinstance(doc, dict):
             raise self.fail(where, "must be a table")
@@ -285,7 +286,9 @@ class _Parser:
                 raise self.fail(where, "radius_m must not be zero")
             return CirclePath(speed, radius)
         if kind == "waypoints":
-            self.check_keys(doc, {"kind", "speed_m_s", "waypoints_ne"}, where)
+            self.check_keys(
+                doc, {"kind", "speed_m_s", "waypoints_ne", "leg_speeds_m_s", "end"}, where
+            )
             points = doc.get("waypoints_ne")
             if not isinstance(points, list) or not points:
                 raise self.fail(where, "waypoints_ne must be a non-empty list of [north_m, east_m]")
@@ -294,11 +297,37 @@ class _Parser:
                 if not (isinstance(p, list) and len(p) == 2):
                     raise self.fail(where, f"waypoint {p!r} is not [north_m, east_m]")
                 ne = self.number({"n": p[0]}, "n", where), self.number({"e": p[1]}, "e", where)
-                if parsed and ne == parsed[-1]:
-                    raise self.fail(where, "two consecutive waypoints are equal")
+                if ne == (parsed[-1] if parsed else start_ne):
+                    raise self.fail(
+                        where, "a waypoint equals the point before it (a leg of length 0)"
+                    )
                 parsed.append(ne)
-            return WaypointPath(speed, tuple(parsed))
+            return WaypointPath(
+                speed, tuple(parsed), self.leg_speeds(doc, where, len(parsed)), self.end(doc, where)
+            )
         raise self.fail(where, f"kind must be line, sine, circle or waypoints, got {kind!r}")
+
+    def leg_speeds(self, doc: dict[str, Any], where: str, legs: int) -> tuple[float, ...]:
+        """leg_speeds_m_s: one positive speed per waypoint (the leg ending there), or absent."""
+        if "leg_speeds_m_s" not in doc:
+            return ()
+        speeds = doc["leg_speeds_m_s"]
+        if not isinstance(speeds, list) or len(speeds) != legs:
+            raise self.fail(
+                where, f"leg_speeds_m_s must be a list of {legs} speeds (one per waypoint)"
+            )
+        parsed = tuple(self.number({"v": v}, "v", f"{where} leg_speeds_m_s") for v in speeds)
+        if min(parsed) <= 0:
+            raise self.fail(where, f"leg_speeds_m_s must all be positive, got {list(parsed)}")
+        return parsed
+
+    def end(self, doc: dict[str, Any], where: str) -> PathEnd:
+        value = doc.get("end", PathEnd.CONTINUE.value)
+        try:
+            return PathEnd(value)
+        except ValueError:
+            known = " or ".join(repr(e.value) for e in PathEnd)
+            raise self.fail(where, f"end must be {known}, got {value!r}") from None
 
     def check_graph(self, vessels: tuple[VesselSpec, ...]) -> None:
         ids = [v.id for v in vessels]
