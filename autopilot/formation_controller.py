@@ -76,6 +76,9 @@ class _Gains(NamedTuple):
     l1_2: float
     l2_1: float  # L2 of (O2), 1/s²
     l2_2: float
+    schedule_ref: float  # U_ref of (S1), m/s; 0: k_s not scheduled
+    kappa_min: float  # the range of κ of (S1)
+    kappa_max: float
     tau_u_min: float
     tau_u_max: float
     tau_r_max: float
@@ -121,6 +124,9 @@ def _kernel_gains(gains: FormationGains, limits: ActuatorLimits, model: VesselMo
         l1_2=gains.eso_l1[1],
         l2_1=gains.eso_l2[0],
         l2_2=gains.eso_l2[1],
+        schedule_ref=gains.speed_schedule_ref_m_s,
+        kappa_min=gains.speed_schedule_range[0],
+        kappa_max=gains.speed_schedule_range[1],
         tau_u_min=limits.surge_force_min_n,
         tau_u_max=limits.surge_force_max_n,
         tau_r_max=limits.yaw_moment_max_nm,
@@ -184,6 +190,15 @@ class FormationOutput:
 
 
 @njit(cache=True)
+def _kappa(g: _Gains, delta_l_hat: FloatArray) -> float:
+    """κ of (S1): the leader's estimated speed ‖Δ̂_L‖ over U_ref, clipped; 1 if off."""
+    if g.schedule_ref <= 0.0:
+        return 1.0
+    speed = math.hypot(delta_l_hat[0], delta_l_hat[1])
+    return min(max(speed / g.schedule_ref, g.kappa_min), g.kappa_max)
+
+
+@njit(cache=True)
 def _virtual(
     g: _Gains,
     rho: float,
@@ -197,24 +212,26 @@ def _virtual(
 ) -> tuple[float, float, float, float, float, float, float, float]:
     """Kinematic step of one follower: (15), (19)-(22), or (O4) in place of (19)-(20).
 
-    [ρ, λ] is the measured s for (19) and the observer's ŝ for (O4).
+    [ρ, λ] is the measured s for (19) and the observer's ŝ for (O4); k_s is κ·k_s of (S1).
     Returns s_e (2), ṡ_d (2), the derivative of ϱ̂ (2), ψ̄ and ū.
     """
+    kappa = _kappa(g, delta_l_hat)
+    k_s1, k_s2 = kappa * g.k_s1, kappa * g.k_s2
     se0 = rho - s_d[0]  # (15)
     se1 = wrap(lam - s_d[1])
     sd_dot0 = g.c * (s_c[0] - s_d[0])  # ṡ_d of s_d = c/(s + c)·s_c
     sd_dot1 = g.c * wrap(s_c[1] - s_d[1])
     if observer:
         # (O4): ω̄ = B̂⁻¹(ṡ_d − k_s ŝ_e) − Δ̂_L, B̂⁻¹ = diag(−1, −ρ̂); ϱ̂ stays at ϱ̂(0) = 0
-        w0 = -(sd_dot0 - g.k_s1 * se0) - delta_l_hat[0]
-        w1 = -rho * (sd_dot1 - g.k_s2 * se1) - delta_l_hat[1]
+        w0 = -(sd_dot0 - k_s1 * se0) - delta_l_hat[0]
+        w1 = -rho * (sd_dot1 - k_s2 * se1) - delta_l_hat[1]
         vr_dot0 = vr_dot1 = 0.0
     else:
         seb0, seb1 = -se0, -se1 / rho  # s_eᵀB = Bᵀs_e, B = diag(−1, −1/ρ) of (12)
         y0, y1 = math.tanh(seb0 / g.delta1), math.tanh(seb1 / g.delta2)  # Y1 of (17)
         # (19): ω̄ = B⁻¹(ṡ_d − k_s s_e) − Y1 ϱ̂, with B⁻¹ = diag(−1, −ρ)
-        w0 = -(sd_dot0 - g.k_s1 * se0) - y0 * varrho_hat[0]
-        w1 = -rho * (sd_dot1 - g.k_s2 * se1) - y1 * varrho_hat[1]
+        w0 = -(sd_dot0 - k_s1 * se0) - y0 * varrho_hat[0]
+        w1 = -rho * (sd_dot1 - k_s2 * se1) - y1 * varrho_hat[1]
         # (20): ϱ̂' = Γ_ϱ[Y1 Bᵀ s_e − k_ϱ ϱ̂]
         vr_dot0 = g.gamma_varrho * (y0 * seb0 - g.k_varrho * varrho_hat[0])
         vr_dot1 = g.gamma_varrho * (y1 * seb1 - g.k_varrho * varrho_hat[1])
@@ -387,10 +404,12 @@ def formation_kernel(
         s_d_n[f, 1] = s_d[f, 1] + dt * sdd1
         varrho_n[f, 0] = varrho_hat[f, 0] + dt * vrd0
         varrho_n[f, 1] = varrho_hat[f, 1] + dt * vrd1
-        if observer[f]:
-            shd0, shd1, dld0, dld1, delta_hat[f, 0], delta_hat[f, 1] = _eso(
+        if observer[f] or g.schedule_ref > 0.0:  # (S1) needs Δ̂_L for every law
+            shd0, shd1, dld0, dld1, dh0, dh1 = _eso(
                 g, s[f, 0], s[f, 1], psi[f], u, v, s_hat[f], delta_l_hat[f]
             )
+            if observer[f]:
+                delta_hat[f, 0], delta_hat[f, 1] = dh0, dh1
             s_hat_n[f, 0] = s_hat[f, 0] + dt * shd0
             s_hat_n[f, 1] = wrap(s_hat[f, 1] + dt * shd1)
             delta_l_n[f, 0] = delta_l_hat[f, 0] + dt * dld0

@@ -54,6 +54,11 @@ class FormationGains:
     # rad/s (README, "Beyond the paper: nn-dsc-observer": faster buys little, costs noise).
     eso_l1: tuple[float, float] = (2.0, 2.0)
     eso_l2: tuple[float, float] = (1.0, 1.0)
+    # Speed scheduling (S1) of k_s (beyond the paper): k_s·κ, κ = ‖Δ̂_L‖/U_ref clipped to
+    # speed_schedule_range, Δ̂_L the leader's velocity estimated by the observer (O1)-(O2)
+    # (which then runs for every law). U_ref = 0: off, k_s as it is (the `paper` preset).
+    speed_schedule_ref_m_s: float = 0.0
+    speed_schedule_range: tuple[float, float] = (1.0, 1.0)
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -73,6 +78,8 @@ class FormationGains:
             raise ConfigError("gains delta and pch_inertia must be positive")
         if min(self.eso_l1) <= 0 or min(self.eso_l2) <= 0:
             raise ConfigError("gains eso_l1 and eso_l2 must be positive (a Hurwitz observer)")
+        if not 0 < self.speed_schedule_range[0] <= self.speed_schedule_range[1]:
+            raise ConfigError("gain speed_schedule_range needs 0 < min <= max")
         if self.hidden_neurons < 1:
             raise ConfigError("gain hidden_neurons must be at least 1")
 
@@ -120,6 +127,8 @@ DEFAULT = replace(
     reverse_surge=True,
     reverse_surge_max_m_s=1.0,
     omega_deadband_m_s=0.02,
+    speed_schedule_ref_m_s=0.3,
+    speed_schedule_range=(0.2, 2.0),
 )
 
 PRESETS: dict[str, FormationGains] = {"paper": PAPER, "default": DEFAULT}
