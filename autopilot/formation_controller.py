@@ -72,6 +72,7 @@ class _Gains(NamedTuple):
     reverse_surge: bool
     reverse_max: float
     deadband: float
+    ramp: float  # (S2), m/s
     l1_1: float  # L1 of (O1), 1/s
     l1_2: float
     l2_1: float  # L2 of (O2), 1/s²
@@ -120,6 +121,7 @@ def _kernel_gains(gains: FormationGains, limits: ActuatorLimits, model: VesselMo
         reverse_surge=gains.reverse_surge,
         reverse_max=gains.reverse_surge_max_m_s,
         deadband=gains.omega_deadband_m_s,
+        ramp=gains.omega_ramp_m_s,
         l1_1=gains.eso_l1[0],
         l1_2=gains.eso_l1[1],
         l2_1=gains.eso_l2[0],
@@ -239,8 +241,13 @@ def _virtual(
     offset = wrap(lam + math.atan2(w1, w0) - psi_ref)
     if g.reverse_surge and abs(offset) > 0.5 * math.pi and math.hypot(w0, w1) < g.reverse_max:
         offset -= math.copysign(math.pi, offset)  # the other root of (21)-(22): ū < 0
-    if math.hypot(w0, w1) < g.deadband:
+    # below the deadband the heading of ω̄ is meaningless: ψ̄ holds ψ_d; (S2) between it and
+    # deadband + ramp the heading offset is scaled down linearly
+    speed = math.hypot(w0, w1)
+    if speed < g.deadband:
         offset = 0.0
+    elif speed < g.deadband + g.ramp:
+        offset *= (speed - g.deadband) / g.ramp
     psi_bar = psi_ref + offset
     u_bar = math.cos(psi_bar - lam) * w0 + math.sin(psi_bar - lam) * w1  # (22)
     return se0, se1, sd_dot0, sd_dot1, vr_dot0, vr_dot1, psi_bar, u_bar

@@ -57,6 +57,9 @@ class FormationGains:
     # Speed scheduling (S1) of k_s (beyond the paper): k_s·κ, κ = ‖Δ̂_L‖/U_ref clipped to
     # speed_schedule_range, Δ̂_L the leader's velocity estimated by the observer (O1)-(O2)
     # (which then runs for every law). U_ref = 0: off, k_s as it is (the `paper` preset).
+    # (S2): above omega_deadband_m_s, the heading offset ψ̄ − ψ_d of (21) is scaled by
+    # (‖ω̄‖ − deadband)/ramp until ‖ω̄‖ = deadband + ramp (m/s; 0: no ramp)
+    omega_ramp_m_s: float = 0.0
     speed_schedule_ref_m_s: float = 0.0
     speed_schedule_range: tuple[float, float] = (1.0, 1.0)
 
@@ -126,7 +129,8 @@ DEFAULT = replace(
     v_init_std=0.1,
     reverse_surge=True,
     reverse_surge_max_m_s=1.0,
-    omega_deadband_m_s=0.02,
+    omega_deadband_m_s=0.05,
+    omega_ramp_m_s=0.05,
     speed_schedule_ref_m_s=0.3,
     speed_schedule_range=(0.2, 2.0),
 )
