@@ -109,7 +109,7 @@ class FleetControl:
                 [v.controller is ControllerKind.NN_DSC_OBSERVER for v in self.followers],
                 dtype=bool,
             ),
-            row_gains=[g for vessels, g in copies for v in vessels if v.is_follower],
+            row_gains=self._row_gains([(vessels, g) for vessels, g in copies]),
         )
         paths = [v.path for v in self.leaders if v.path is not None]
         if len(paths) != len(self.leaders):
@@ -127,6 +127,17 @@ class FleetControl:
         self.formation_state: FormationState | None = None
         self.leader_states: list[LeaderState] = self._initial_leader_states()
         self.last_leader_outputs: list[LeaderOutput] = []
+
+    def _row_gains(
+        self, copies: Sequence[tuple[tuple[VesselSpec, ...], FormationGains]]
+    ) -> list[FormationGains]:
+        """Every follower's gains: `for_chained()` for one whose leader is a follower (S3)."""
+        return [
+            g.for_chained() if self.scenario.vessel(v.leader).is_follower else g
+            for vessels, g in copies
+            for v in vessels
+            if v.leader is not None
+        ]
 
     def _initial_leader_states(self) -> list[LeaderState]:
         """One LeaderState (of one row) per leader, in `leaders` order."""
@@ -158,7 +169,12 @@ class FleetControl:
             )
         old = self.formation
         self.formation = FormationController(
-            gains, old.limits, old.model, old.model_based, old.observer
+            gains,
+            old.limits,
+            old.model,
+            old.model_based,
+            old.observer,
+            self._row_gains([(self.followers, gains)]),
         )
 
     def set_limits(self, limits: ActuatorLimits) -> None:

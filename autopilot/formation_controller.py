@@ -73,6 +73,7 @@ class _Gains(NamedTuple):
     reverse_max: float
     deadband: float
     ramp: float  # (S2), m/s
+    feedforward: bool  # (S3): (19) − Δ̂_L
     l1_1: float  # L1 of (O1), 1/s
     l1_2: float
     l2_1: float  # L2 of (O2), 1/s²
@@ -122,6 +123,7 @@ def _kernel_gains(gains: FormationGains, limits: ActuatorLimits, model: VesselMo
         reverse_max=gains.reverse_surge_max_m_s,
         deadband=gains.omega_deadband_m_s,
         ramp=gains.omega_ramp_m_s,
+        feedforward=gains.leader_feedforward,
         l1_1=gains.eso_l1[0],
         l1_2=gains.eso_l1[1],
         l2_1=gains.eso_l2[0],
@@ -231,9 +233,12 @@ def _virtual(
     else:
         seb0, seb1 = -se0, -se1 / rho  # s_eᵀB = Bᵀs_e, B = diag(−1, −1/ρ) of (12)
         y0, y1 = math.tanh(seb0 / g.delta1), math.tanh(seb1 / g.delta2)  # Y1 of (17)
-        # (19): ω̄ = B⁻¹(ṡ_d − k_s s_e) − Y1 ϱ̂, with B⁻¹ = diag(−1, −ρ)
+        # (19): ω̄ = B⁻¹(ṡ_d − k_s s_e) − Y1 ϱ̂, with B⁻¹ = diag(−1, −ρ); (S3): − Δ̂_L
         w0 = -(sd_dot0 - k_s1 * se0) - y0 * varrho_hat[0]
         w1 = -rho * (sd_dot1 - k_s2 * se1) - y1 * varrho_hat[1]
+        if g.feedforward:
+            w0 -= delta_l_hat[0]
+            w1 -= delta_l_hat[1]
         # (20): ϱ̂' = Γ_ϱ[Y1 Bᵀ s_e − k_ϱ ϱ̂]
         vr_dot0 = g.gamma_varrho * (y0 * seb0 - g.k_varrho * varrho_hat[0])
         vr_dot1 = g.gamma_varrho * (y1 * seb1 - g.k_varrho * varrho_hat[1])
@@ -411,7 +416,7 @@ def formation_kernel(
         s_d_n[f, 1] = s_d[f, 1] + dt * sdd1
         varrho_n[f, 0] = varrho_hat[f, 0] + dt * vrd0
         varrho_n[f, 1] = varrho_hat[f, 1] + dt * vrd1
-        if observer[f] or g.schedule_ref > 0.0:  # (S1) needs Δ̂_L for every law
+        if observer[f] or g.schedule_ref > 0.0 or g.feedforward:  # (S1), (S3) need Δ̂_L
             shd0, shd1, dld0, dld1, dh0, dh1 = _eso(
                 g, s[f, 0], s[f, 1], psi[f], u, v, s_hat[f], delta_l_hat[f]
             )

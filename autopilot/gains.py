@@ -62,6 +62,15 @@ class FormationGains:
     omega_ramp_m_s: float = 0.0
     speed_schedule_ref_m_s: float = 0.0
     speed_schedule_range: tuple[float, float] = (1.0, 1.0)
+    # String-stable treatment (S3) of a chained follower, one whose leader is itself a
+    # follower (beyond the paper): `for_chained` gives its gains, k_s scaled by
+    # chain_k_s_scale, the observer (O1)-(O2) on chain_eso_l1, chain_eso_l2 and, with
+    # chain_feedforward, the law (19) fed forward with −Δ̂_L as (O4) is (leader_feedforward).
+    chain_k_s_scale: float = 1.0
+    chain_eso_l1: tuple[float, float] = (2.0, 2.0)
+    chain_eso_l2: tuple[float, float] = (1.0, 1.0)
+    chain_feedforward: bool = False
+    leader_feedforward: bool = False  # (19) + (S3) feed-forward −Δ̂_L; set by for_chained
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -85,6 +94,16 @@ class FormationGains:
             raise ConfigError("gain speed_schedule_range needs 0 < min <= max")
         if self.hidden_neurons < 1:
             raise ConfigError("gain hidden_neurons must be at least 1")
+
+    def for_chained(self) -> FormationGains:
+        """The gains of a follower whose leader is a follower, (S3)."""
+        return replace(
+            self,
+            k_s=(self.k_s[0] * self.chain_k_s_scale, self.k_s[1] * self.chain_k_s_scale),
+            eso_l1=self.chain_eso_l1,
+            eso_l2=self.chain_eso_l2,
+            leader_feedforward=self.leader_feedforward or self.chain_feedforward,
+        )
 
     def with_values(self, **values: object) -> FormationGains:
         """A copy with some values changed (validated); unknown names are a ConfigError."""
@@ -133,6 +152,10 @@ DEFAULT = replace(
     omega_ramp_m_s=0.05,
     speed_schedule_ref_m_s=0.3,
     speed_schedule_range=(0.2, 2.0),
+    chain_k_s_scale=0.45,
+    chain_eso_l1=(2.0, 2.0),
+    chain_eso_l2=(0.1, 0.1),
+    chain_feedforward=True,
 )
 
 PRESETS: dict[str, FormationGains] = {"paper": PAPER, "default": DEFAULT}
