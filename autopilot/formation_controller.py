@@ -40,7 +40,14 @@ from numba import njit
 
 from autopilot.gains import FormationGains
 from autopilot.los import wrap
-from vehicle_sim.model import ActuatorLimits, FloatArray, ModelParams, VesselModel, hull_force
+from vehicle_sim.model import (
+    ActuatorLimits,
+    FloatArray,
+    ModelParams,
+    VesselModel,
+    hull_force,
+    sway_zero_rad_s,
+)
 
 XI_DIM = 8  # ξ = [u, v, r, u_e, r_e, u̇_d, ṙ_d, 1] of (38)
 
@@ -97,11 +104,20 @@ _GAIN_ROW = np.dtype(
 )
 
 
+def hull_scale(gains: FormationGains, model: VesselModel) -> float:
+    """η of (S4): min(1, z/z_ref) for the hull's right-half-plane zero z; 1 when off."""
+    if gains.hull_zero_ref_rad_s <= 0:
+        return 1.0
+    speed = gains.speed_schedule_ref_m_s or 0.3
+    return min(1.0, sway_zero_rad_s(model, speed, 0.2) / gains.hull_zero_ref_rad_s)
+
+
 def _kernel_gains(gains: FormationGains, limits: ActuatorLimits, model: VesselModel) -> _Gains:
+    eta = hull_scale(gains, model)
     return _Gains(
         c=gains.command_filter_c,
-        k_s1=gains.k_s[0],
-        k_s2=gains.k_s[1],
+        k_s1=gains.k_s[0] * eta,
+        k_s2=gains.k_s[1] * eta,
         gamma_varrho=gains.gamma_varrho,
         k_varrho=gains.k_varrho,
         delta1=gains.delta[0],
@@ -123,7 +139,7 @@ def _kernel_gains(gains: FormationGains, limits: ActuatorLimits, model: VesselMo
         reverse_max=gains.reverse_surge_max_m_s,
         deadband=gains.omega_deadband_m_s,
         ramp=gains.omega_ramp_m_s,
-        feedforward=gains.leader_feedforward,
+        feedforward=gains.leader_feedforward or (eta < 1.0 and gains.chain_feedforward),
         l1_1=gains.eso_l1[0],
         l1_2=gains.eso_l1[1],
         l2_1=gains.eso_l2[0],

@@ -71,6 +71,11 @@ class FormationGains:
     chain_eso_l2: tuple[float, float] = (1.0, 1.0)
     chain_feedforward: bool = False
     leader_feedforward: bool = False  # (19) + (S3) feed-forward −Δ̂_L; set by for_chained
+    # Hull scaling (S4) (beyond the paper): k_s·η, η = min(1, z/z_ref), z the right-half-plane
+    # zero U/|v/r| of the scenario's hull in a steady turn at U = speed_schedule_ref_m_s
+    # (0.3 m/s if that is 0) and r = 0.2 rad/s (`vehicle_sim.model.sway_zero_rad_s`); z_ref =
+    # hull_zero_ref_rad_s (0: off). With η < 1 and chain_feedforward, (19) gets −Δ̂_L as in (S3).
+    hull_zero_ref_rad_s: float = 0.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -156,6 +161,7 @@ DEFAULT = replace(
     chain_eso_l1=(2.0, 2.0),
     chain_eso_l2=(0.1, 0.1),
     chain_feedforward=True,
+    hull_zero_ref_rad_s=0.65,
 )
 
 PRESETS: dict[str, FormationGains] = {"paper": PAPER, "default": DEFAULT}

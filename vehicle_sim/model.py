@@ -211,6 +211,25 @@ def _damping_per_vessel(p: ModelParams, nu: FloatArray) -> FloatArray:
     return out
 
 
+def sway_zero_rad_s(model: VesselModel, speed_m_s: float, yaw_rate_rad_s: float) -> float:
+    """U/|v/r| of the steady turn at surge speed U and yaw rate r: the frequency of the
+    right-half-plane zero from yaw to lateral motion (the hull sways outwards by v ≈ (v/r)·r
+    before its heading carries it round, controller_notes pitfall 4). v solves the sway row
+    of (2) in steady state, m11·U·r + d22(v)·v + d23(v)·r = 0, by bisection."""
+    p = model.params
+    u, r = speed_m_s, yaw_rate_rad_s
+
+    def sway_force(v: float) -> float:
+        d = damping_terms(p, u, v, r)
+        return p.m11 * u * r + d[1] * v + d[2] * r
+
+    lo, hi = -10.0 * u, 0.0  # sway_force(lo) < 0 <= sway_force(hi) for r > 0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if sway_force(mid) > 0 else (mid, hi)
+    return u * r / abs(0.5 * (lo + hi))
+
+
 def damping(model: VesselModel, nu: FloatArray) -> tuple[FloatArray, ...]:
     """(d11, d22, d23, d32, d33) of D(ν), each of shape (N,), for ν of shape (N, 3)."""
     d = _damping_per_vessel(model.params, np.ascontiguousarray(nu, dtype=float))
