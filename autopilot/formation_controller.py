@@ -81,6 +81,7 @@ class _Gains(NamedTuple):
     deadband: float
     ramp: float  # (S2), m/s
     feedforward: bool  # (S3): (19) − Δ̂_L
+    on_s_hat: bool  # (S5): (19) on the observer's ŝ
     l1_1: float  # L1 of (O1), 1/s
     l1_2: float
     l2_1: float  # L2 of (O2), 1/s²
@@ -140,6 +141,7 @@ def _kernel_gains(gains: FormationGains, limits: ActuatorLimits, model: VesselMo
         deadband=gains.omega_deadband_m_s,
         ramp=gains.omega_ramp_m_s,
         feedforward=gains.leader_feedforward or (eta < 1.0 and gains.chain_feedforward),
+        on_s_hat=gains.law_19_on_s_hat,
         l1_1=gains.eso_l1[0],
         l1_2=gains.eso_l1[1],
         l2_1=gains.eso_l2[0],
@@ -364,8 +366,8 @@ def formation_kernel(
     z, sig, sigp = np.empty(neurons), np.empty(neurons), np.empty(neurons)
     for f in range(n):
         g = gains[f]
-        # (O4) runs on the observer's ŝ, (19) on the measured s
-        obs = s_hat[f] if observer[f] else s[f]
+        # (O4) runs on the observer's ŝ, (19) on the measured s, or on ŝ with (S5)
+        obs = s_hat[f] if observer[f] or g.on_s_hat else s[f]
         se0, se1, sdd0, sdd1, vrd0, vrd1, psi_bar, u_bar = _virtual(
             g,
             obs[0],
@@ -432,7 +434,7 @@ def formation_kernel(
         s_d_n[f, 1] = s_d[f, 1] + dt * sdd1
         varrho_n[f, 0] = varrho_hat[f, 0] + dt * vrd0
         varrho_n[f, 1] = varrho_hat[f, 1] + dt * vrd1
-        if observer[f] or g.schedule_ref > 0.0 or g.feedforward:  # (S1), (S3) need Δ̂_L
+        if observer[f] or g.schedule_ref > 0.0 or g.feedforward or g.on_s_hat:  # (S1), (S3), (S5)
             shd0, shd1, dld0, dld1, dh0, dh1 = _eso(
                 g, s[f, 0], s[f, 1], psi[f], u, v, s_hat[f], delta_l_hat[f]
             )

@@ -76,6 +76,9 @@ class FormationGains:
     # (0.3 m/s if that is 0) and r = 0.2 rad/s (`vehicle_sim.model.sway_zero_rad_s`); z_ref =
     # hull_zero_ref_rad_s (0: off). With η < 1 and chain_feedforward, (19) gets −Δ̂_L as in (S3).
     hull_zero_ref_rad_s: float = 0.0
+    # (S5) (beyond the paper): the law (19) runs on the observer's ŝ of (O1) instead of the
+    # measured s, as (O4) does: measurement noise then does not enter ψ̄ one for one.
+    law_19_on_s_hat: bool = False
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -162,6 +165,7 @@ DEFAULT = replace(
     chain_eso_l2=(0.1, 0.1),
     chain_feedforward=True,
     hull_zero_ref_rad_s=0.65,
+    law_19_on_s_hat=True,
 )
 
 PRESETS: dict[str, FormationGains] = {"paper": PAPER, "default": DEFAULT}
