@@ -114,11 +114,15 @@ def hull_scale(gains: FormationGains, model: VesselModel) -> float:
 
 
 def _kernel_gains(gains: FormationGains, limits: ActuatorLimits, model: VesselModel) -> _Gains:
-    eta = hull_scale(gains, model)
+    # (S4) the hull's η and (S3) a chained follower's scale: k_s·min(η, chain_k_s_scale)
+    scale = min(hull_scale(gains, model), gains.chain_k_s_scale if gains.chained else 1.0)
+    eso_l1, eso_l2 = (
+        (gains.chain_eso_l1, gains.chain_eso_l2) if gains.chained else (gains.eso_l1, gains.eso_l2)
+    )
     return _Gains(
         c=gains.command_filter_c,
-        k_s1=gains.k_s[0] * eta,
-        k_s2=gains.k_s[1] * eta,
+        k_s1=gains.k_s[0] * scale,
+        k_s2=gains.k_s[1] * scale,
         gamma_varrho=gains.gamma_varrho,
         k_varrho=gains.k_varrho,
         delta1=gains.delta[0],
@@ -140,12 +144,12 @@ def _kernel_gains(gains: FormationGains, limits: ActuatorLimits, model: VesselMo
         reverse_max=gains.reverse_surge_max_m_s,
         deadband=gains.omega_deadband_m_s,
         ramp=gains.omega_ramp_m_s,
-        feedforward=gains.leader_feedforward or (eta < 1.0 and gains.chain_feedforward),
+        feedforward=scale < 1.0 and gains.chain_feedforward,
         on_s_hat=gains.law_19_on_s_hat,
-        l1_1=gains.eso_l1[0],
-        l1_2=gains.eso_l1[1],
-        l2_1=gains.eso_l2[0],
-        l2_2=gains.eso_l2[1],
+        l1_1=eso_l1[0],
+        l1_2=eso_l1[1],
+        l2_1=eso_l2[0],
+        l2_2=eso_l2[1],
         schedule_ref=gains.speed_schedule_ref_m_s,
         kappa_min=gains.speed_schedule_range[0],
         kappa_max=gains.speed_schedule_range[1],

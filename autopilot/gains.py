@@ -63,18 +63,19 @@ class FormationGains:
     speed_schedule_ref_m_s: float = 0.0
     speed_schedule_range: tuple[float, float] = (1.0, 1.0)
     # String-stable treatment (S3) of a chained follower, one whose leader is itself a
-    # follower (beyond the paper): `for_chained` gives its gains, k_s scaled by
-    # chain_k_s_scale, the observer (O1)-(O2) on chain_eso_l1, chain_eso_l2 and, with
-    # chain_feedforward, the law (19) fed forward with −Δ̂_L as (O4) is (leader_feedforward).
+    # follower (beyond the paper; `for_chained` sets `chained`): k_s·min(η, chain_k_s_scale)
+    # (η of (S4)), the observer (O1)-(O2) on chain_eso_l1, chain_eso_l2. With
+    # chain_feedforward, a follower whose k_s is lowered by (S3) or (S4) feeds −Δ̂_L forward
+    # in (19), as (O4) does.
     chain_k_s_scale: float = 1.0
     chain_eso_l1: tuple[float, float] = (2.0, 2.0)
     chain_eso_l2: tuple[float, float] = (1.0, 1.0)
     chain_feedforward: bool = False
-    leader_feedforward: bool = False  # (19) + (S3) feed-forward −Δ̂_L; set by for_chained
+    chained: bool = False
     # Hull scaling (S4) (beyond the paper): k_s·η, η = min(1, z/z_ref), z the right-half-plane
     # zero U/|v/r| of the scenario's hull in a steady turn at U = speed_schedule_ref_m_s
     # (0.3 m/s if that is 0) and r = 0.2 rad/s (`vehicle_sim.model.sway_zero_rad_s`); z_ref =
-    # hull_zero_ref_rad_s (0: off). With η < 1 and chain_feedforward, (19) gets −Δ̂_L as in (S3).
+    # hull_zero_ref_rad_s (0: off).
     hull_zero_ref_rad_s: float = 0.0
     # (S5) (beyond the paper): the law (19) runs on the observer's ŝ of (O1) instead of the
     # measured s, as (O4) does: measurement noise then does not enter ψ̄ one for one.
@@ -105,13 +106,7 @@ class FormationGains:
 
     def for_chained(self) -> FormationGains:
         """The gains of a follower whose leader is a follower, (S3)."""
-        return replace(
-            self,
-            k_s=(self.k_s[0] * self.chain_k_s_scale, self.k_s[1] * self.chain_k_s_scale),
-            eso_l1=self.chain_eso_l1,
-            eso_l2=self.chain_eso_l2,
-            leader_feedforward=self.leader_feedforward or self.chain_feedforward,
-        )
+        return replace(self, chained=True)
 
     def with_values(self, **values: object) -> FormationGains:
         """A copy with some values changed (validated); unknown names are a ConfigError."""
@@ -150,7 +145,7 @@ PAPER = FormationGains(
 DEFAULT = replace(
     PAPER,
     k_s=(1.0, 1.0),
-    gamma1_s=0.03,
+    gamma1_s=0.15,
     k_w=0.02,
     k_v=0.02,
     v_init_std=0.1,
