@@ -87,6 +87,7 @@ class _Gains(NamedTuple):
     l2_1: float  # L2 of (O2), 1/s²
     l2_2: float
     schedule_ref: float  # U_ref of (S1), m/s; 0: k_s not scheduled
+    k_s_scale: float  # min(η, chain_k_s_scale) of (S3)-(S4)
     kappa_min: float  # the range of κ of (S1)
     kappa_max: float
     tau_u_min: float
@@ -121,8 +122,8 @@ def _kernel_gains(gains: FormationGains, limits: ActuatorLimits, model: VesselMo
     )
     return _Gains(
         c=gains.command_filter_c,
-        k_s1=gains.k_s[0] * scale,
-        k_s2=gains.k_s[1] * scale,
+        k_s1=gains.k_s[0],
+        k_s2=gains.k_s[1],
         gamma_varrho=gains.gamma_varrho,
         k_varrho=gains.k_varrho,
         delta1=gains.delta[0],
@@ -151,6 +152,7 @@ def _kernel_gains(gains: FormationGains, limits: ActuatorLimits, model: VesselMo
         l2_1=eso_l2[0],
         l2_2=eso_l2[1],
         schedule_ref=gains.speed_schedule_ref_m_s,
+        k_s_scale=scale,
         kappa_min=gains.speed_schedule_range[0],
         kappa_max=gains.speed_schedule_range[1],
         tau_u_min=limits.surge_force_min_n,
@@ -217,11 +219,12 @@ class FormationOutput:
 
 @njit(cache=True)
 def _kappa(g: _Gains, delta_l_hat: FloatArray) -> float:
-    """κ of (S1): the leader's estimated speed ‖Δ̂_L‖ over U_ref, clipped; 1 if off."""
+    """κ of (S1), with the scale of (S3)-(S4): (‖Δ̂_L‖/U_ref)·scale, clipped (the scale alone
+    if (S1) is off)."""
     if g.schedule_ref <= 0.0:
-        return 1.0
+        return g.k_s_scale
     speed = math.hypot(delta_l_hat[0], delta_l_hat[1])
-    return min(max(speed / g.schedule_ref, g.kappa_min), g.kappa_max)
+    return min(max(speed / g.schedule_ref * g.k_s_scale, g.kappa_min), g.kappa_max)
 
 
 @njit(cache=True)

@@ -145,6 +145,7 @@ PAPER = FormationGains(
 DEFAULT = replace(
     PAPER,
     k_s=(1.0, 1.0),
+    delta=(3.0, 3.0),
     gamma1_s=0.15,
     k_w=0.02,
     k_v=0.02,
