@@ -1,0 +1,213 @@
+"""Formation robustness (issue 13): the convergence verdict and the heading turned, the leader's
+waypoint paths with a speed per leg and an end behaviour, and closed loops of the robustness
+suite (a chain of depth 3 converges with the shipped gains; `--gains paper` spins and is
+flagged)."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from autopilot.gains import DEFAULT, PAPER
+from autopilot.leader import PathEnd, WaypointPath
+from vehicle_sim.errors import ConfigError
+from vehicle_sim.inprocess import run
+from vehicle_sim.metrics import SPIN_REV_MAX, converged, net_turn_rev
+from vehicle_sim.model import DO_PAN, MIC2004, sway_zero_rad_s
+from vehicle_sim.run_output import fleet_metrics
+from vehicle_sim.scenario import load_scenario, parse_scenario
+
+DT = 0.01
+
+# --- the verdict -------------------------------------------------------------------------------
+
+
+def test_net_turn_counts_full_circles_through_the_wrap():
+    t = np.arange(0.0, 30.0, DT)
+    psi = np.angle(np.exp(1j * 0.5 * t))  # 0.5 rad/s, wrapped to (−π, π]
+    assert net_turn_rev(psi) == pytest.approx(0.5 * t[-1] / (2 * math.pi), rel=1e-9)
+    assert net_turn_rev(-psi) == pytest.approx(-0.5 * t[-1] / (2 * math.pi), rel=1e-9)
+    wobble = 0.8 * np.sin(3.0 * t)  # |r| up to 2.4 rad/s, no net turn
+    assert abs(net_turn_rev(wobble)) < 0.2
+
+
+@pytest.mark.parametrize(
+    ("args", "expected"),
+    [
+        ((0.3, 0.0, 0.02, 0.01), True),
+        ((0.3, 0.0, 3.0, 3.1), True),  # on a circle, turning with its leader
+        ((0.3, 0.0, SPIN_REV_MAX + 0.01, 0.0), False),  # spinning
+        ((0.3, 0.0, -3.0, 0.0), False),
+        ((0.3, 0.06, 0.0, 0.0), False),  # saturated
+        ((1.2, 0.0, 0.0, 0.0), False),  # too far
+        ((math.nan, 0.0, 0.0, 0.0), False),
+        ((0.3, 0.0, math.nan, 0.0), False),
+    ],
+)
+def test_converged_rule(args, expected):
+    assert converged(*args) is expected
+
+
+# --- closed loops of the suite -----------------------------------------------------------------
+
+
+def suite_metrics(name: str, gains, duration_s: float = 100.0):
+    scenario = load_scenario(name)
+    rec = run(scenario, gains, duration_s, DT)
+    return fleet_metrics(scenario, rec.t_s, rec.vessel_ids, rec.states, rec.tau)
+
+
+def test_chain_of_depth_3_converges_and_does_not_amplify():
+    metrics = suite_metrics("robust-chain3", DEFAULT)
+    assert [(m.id, m.leader) for m in metrics] == [(1, 9), (2, 1), (3, 2)]
+    for m in metrics:
+        assert m.converged, m
+        assert m.steady_pos_err_rms_m < 0.35
+        assert m.steady_abs_r_max_rad_s < 0.35
+        assert abs(m.steady_net_turn_rev) < 0.1
+    first, last = metrics[0], metrics[-1]
+    assert last.steady_abs_r_max_rad_s <= 1.5 * first.steady_abs_r_max_rad_s
+    assert last.steady_pos_err_rms_m <= 1.5 * first.steady_pos_err_rms_m
+
+
+def test_paper_gains_spin_and_are_flagged_not_converged():
+    """With the paper's k_s = 5 the followers spin (README): every one is flagged, the
+    steady error alone would not say so."""
+    metrics = suite_metrics("paper-line", PAPER, 60.0)
+    for m in metrics:
+        assert not m.converged
+        spin = abs(m.steady_net_turn_rev - m.steady_leader_net_turn_rev) >= SPIN_REV_MAX
+        assert spin or m.saturated_fraction_after_10s > 0.05
+        assert m.steady_pos_err_rms_m < 1.0  # which looks like a formation
+
+
+def test_hull_zero_of_the_two_hulls():
+    """(S4)'s z = U/|v/r|: 0.66 rad/s for Do & Pan, a third of it for mic2004."""
+    assert sway_zero_rad_s(DO_PAN, 0.3, 0.2) == pytest.approx(0.658, abs=0.005)
+    assert sway_zero_rad_s(MIC2004, 0.3, 0.2) == pytest.approx(0.213, abs=0.005)
+
+
+# --- waypoint paths: keys, validation, behaviour ---------------------------------------------
+
+WAYPOINT_LEADER = """
+[perturbations]
+unmodelled = false
+disturbance = false
+
+[[vessels]]
+id = 5
+north_m = 0.0
+east_m = 0.0
+path = {{ kind = "waypoints", speed_m_s = 0.3, waypoints_ne = [[6.0, 0.0], [9.0, 0.0]]{extra} }}
+
+[[vessels]]
+id = 1
+north_m = -1.5
+east_m = 1.5
+leader = 5
+range_m = 2.0
+bearing_deg = -45.0
+"""
+
+
+def waypoint_scenario(extra: str):
+    return parse_scenario(WAYPOINT_LEADER.format(extra=extra), source="wp.toml")
+
+
+def test_waypoint_keys_parse():
+    path = waypoint_scenario(', leg_speeds_m_s = [0.4, 0.1], end = "stop"').vessel(5).path
+    assert path == WaypointPath(0.3, ((6.0, 0.0), (9.0, 0.0)), (0.4, 0.1), PathEnd.STOP)
+    assert path.leg_speeds == (0.4, 0.1)
+    plain = waypoint_scenario("").vessel(5).path
+    assert plain.end is PathEnd.CONTINUE and plain.leg_speeds == (0.3, 0.3)
+
+
+BAD_WAYPOINTS = {
+    "short": (", leg_speeds_m_s = [0.3]", "list of 2 speeds"),
+    "not-a-list": (", leg_speeds_m_s = 0.3", "list of 2 speeds"),
+    "zero": (", leg_speeds_m_s = [0.3, 0.0]", "must all be positive"),
+    "text": (', leg_speeds_m_s = [0.3, "fast"]', "must be a number"),
+    "end": (', end = "halt"', "end must be 'continue' or 'stop'"),
+    "end-type": (", end = 1", "end must be"),
+    "unknown": (", loop = true", "unknown key(s) loop"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_WAYPOINTS))
+def test_bad_waypoint_keys_are_one_line_config_errors(case):
+    extra, needle = BAD_WAYPOINTS[case]
+    with pytest.raises(ConfigError) as info:
+        waypoint_scenario(extra)
+    assert needle in str(info.value)
+    assert str(info.value).startswith("wp.toml: vessel 5 path")
+    assert "\n" not in str(info.value)
+
+
+def test_a_leg_of_length_zero_is_refused():
+    text = WAYPOINT_LEADER.format(extra="").replace("[[6.0, 0.0],", "[[0.0, 0.0],")
+    with pytest.raises(ConfigError, match="a leg of length 0"):
+        parse_scenario(text)
+
+
+@pytest.mark.parametrize("case", ["zero", "end"])
+def test_cli_refuses_bad_waypoint_keys_with_one_line_and_exit_2(tmp_path, case):
+    extra, needle = BAD_WAYPOINTS[case]
+    path = tmp_path / "wp.toml"
+    path.write_text(WAYPOINT_LEADER.format(extra=extra), encoding="utf-8")
+    proc = subprocess.run(
+        [sys.executable, "-m", "vehicle_sim.run_cli", "--scenario", str(path), "--quiet"],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=120,
+    )
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    lines = proc.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("asv-run: ") and needle in lines[0]
+
+
+def leader_track(extra: str, duration_s: float):
+    scenario = waypoint_scenario(extra)
+    rec = run(scenario, DEFAULT, duration_s, DT)
+    return rec, rec.states[:, scenario.index[5]]
+
+
+def test_leader_flies_each_leg_at_its_speed():
+    _, x = leader_track(", leg_speeds_m_s = [0.4, 0.15]", 50.0)
+    north = x[:, 0]
+    first = (north > 2.0) & (north < 5.0)
+    second = (north > 7.0) & (north < 8.5)
+    assert np.mean(x[first, 3]) == pytest.approx(0.4, abs=0.01)
+    assert np.mean(x[second, 3]) == pytest.approx(0.15, abs=0.01)
+    assert north[-1] > 10.0  # end = "continue": straight on past the last waypoint
+
+
+def test_leader_stops_at_the_last_waypoint_and_stays():
+    rec, x = leader_track(', end = "stop"', 80.0)
+    late = rec.t_s > 50.0
+    assert np.max(np.hypot(x[late, 0] - 9.0, x[late, 1])) < 0.1
+    assert np.max(np.abs(x[late, 3])) < 0.01 and np.max(np.abs(x[late, 5])) < 0.01
+
+
+# --- the printed summary and metrics.json ------------------------------------------------------
+
+
+def test_cli_names_the_followers_that_did_not_converge(tmp_path):
+    out = tmp_path / "o"
+    proc = subprocess.run(
+        [sys.executable, "-m", "vehicle_sim.run_cli", "--scenario", "paper-line", "--gains",
+         "paper", "--duration", "60", "--out", str(out), "--no-figures", "--quiet"],
+        capture_output=True, text=True, cwd=tmp_path, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "not converged" in proc.stdout and "F1, F2, F3, F4" in proc.stdout
+    doc = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
+    for f in doc["followers"]:
+        assert f["converged"] is False
+        assert {"steady_net_turn_rev", "steady_leader_net_turn_rev"} <= set(f)
