@@ -185,7 +185,7 @@ def markdown(results: list[Result], args: argparse.Namespace, wall_s: float) -> 
     ]
     for r in results:
         w = worst(r)
-        mark = "" if w["converged"] == w["followers"] else " **"
+        mark = "" if w["converged"] == w["followers"] else "**"
         lines.append(
             f"| {r.case.label} ({r.case.duration_s:g} s) | {r.law.value} | "
             f"{w['worst_steady_pos_err_m']:.3f} | {w['worst_steady_abs_r_rad_s']:.3f} | "
