@@ -40,7 +40,12 @@ from vehicle_sim.cli_common import (
 from vehicle_sim.errors import ConfigError
 from vehicle_sim.faults import LinkFaults, ProcessAction, ProcessFault
 from vehicle_sim.rerun_cli import RRD_NAME, merge_recordings
-from vehicle_sim.run_output import fleet_metrics, read_trajectories_csv, write_metrics_json
+from vehicle_sim.run_output import (
+    fleet_metrics,
+    read_trajectories_csv,
+    summary_lines,
+    write_metrics_json,
+)
 from vehicle_sim.scenario import (
     Scenario,
 )
@@ -481,8 +486,7 @@ def _run(
         f"{scenario.name} (SITL, {'real time' if args.realtime else 'lockstep'}): "
         f"{t[-1]:.0f} s simulated at {status['real_time_factor']:.1f}x real time -> {out}"
     )
-    for m in metrics:
-        print(f"  F{m.id} -> L{m.leader}: steady position error {m.steady_pos_err_rms_m:.3f} m RMS")
+    print("\n".join(summary_lines(metrics)))
     print(f"  logs: {', '.join(sorted(p.name for p in out.glob('*.log')))}")
     return 0
 

@@ -23,7 +23,12 @@ from vehicle_sim.cli_common import (
 from vehicle_sim.errors import ConfigError
 from vehicle_sim.inprocess import MeasurementNoise, RunRecord, run
 from vehicle_sim.recording import add_recording_options, log_run, recorder_from_args
-from vehicle_sim.run_output import fleet_metrics, write_metrics_json, write_trajectories_csv
+from vehicle_sim.run_output import (
+    fleet_metrics,
+    summary_lines,
+    write_metrics_json,
+    write_trajectories_csv,
+)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -120,24 +125,7 @@ def _main(argv: list[str] | None) -> int:
     if not args.no_figures:
         figures.write_all(record, out)
     print(f"{scenario.name}: {args.duration:g} s simulated in {wall:.2f} s wall -> {out}")
-    for m in metrics:
-        print(
-            f"  F{m.id} ({m.controller}) -> L{m.leader}: steady position error "
-            f"{m.steady_pos_err_rms_m:.3f} m RMS, tau_u after 10 s "
-            f"[{m.tau_u_range_after_10s_n[0]:.2f}, {m.tau_u_range_after_10s_n[1]:.2f}] N, "
-            f"tau_r [{m.tau_r_range_after_10s_nm[0]:.2f}, {m.tau_r_range_after_10s_nm[1]:.2f}]"
-            " N·m, "
-            f"steady max |r| {m.steady_abs_r_max_rad_s:.3f} rad/s, turned "
-            f"{m.steady_net_turn_rev:+.2f} rev (leader {m.steady_leader_net_turn_rev:+.2f}), "
-            f"saturated {m.saturated_fraction_after_10s:.0%}"
-            f"{'' if m.converged else ', NOT CONVERGED'}"
-        )
-    failed = [f"F{m.id}" for m in metrics if not m.converged]
-    print(
-        f"  not converged (spin, saturation or error; README 'Convergence'): {', '.join(failed)}"
-        if failed
-        else f"  all {len(metrics)} followers converged"
-    )
+    print("\n".join(summary_lines(metrics)))
     return 0
 
 

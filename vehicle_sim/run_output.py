@@ -112,3 +112,27 @@ def write_metrics_json(
     doc = {**header, "followers": [m.as_dict() for m in followers]}
     path.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
     return doc
+
+
+def summary_lines(followers: list[FollowerMetrics]) -> list[str]:
+    """The printed summary of a run (`asv-run`, `asv-sitl`): a line per follower, then the
+    followers that did not converge (`vehicle_sim.metrics.converged`)."""
+    lines = [
+        f"  F{m.id} ({m.controller}) -> L{m.leader}: steady position error "
+        f"{m.steady_pos_err_rms_m:.3f} m RMS, tau_u after 10 s "
+        f"[{m.tau_u_range_after_10s_n[0]:.2f}, {m.tau_u_range_after_10s_n[1]:.2f}] N, "
+        f"tau_r [{m.tau_r_range_after_10s_nm[0]:.2f}, {m.tau_r_range_after_10s_nm[1]:.2f}]"
+        f" N·m, steady max |r| {m.steady_abs_r_max_rad_s:.3f} rad/s, turned "
+        f"{m.steady_net_turn_rev:+.2f} rev (leader {m.steady_leader_net_turn_rev:+.2f}), "
+        f"saturated {m.saturated_fraction_after_10s:.0%}"
+        f"{'' if m.converged else ', NOT CONVERGED'}"
+        for m in followers
+    ]
+    failed = [f"F{m.id}" for m in followers if not m.converged]
+    lines.append(
+        f"  not converged (spin, saturation or error; README 'Formation robustness'): "
+        f"{', '.join(failed)}"
+        if failed
+        else f"  all {len(followers)} followers converged"
+    )
+    return lines
