@@ -13,8 +13,10 @@ import sys
 import numpy as np
 import pytest
 
+from autopilot.fleet import FleetControl
 from autopilot.gains import DEFAULT, PAPER
 from autopilot.leader import PathEnd, WaypointPath
+from vehicle_sim.dynamics import Dynamics
 from vehicle_sim.errors import ConfigError
 from vehicle_sim.inprocess import run
 from vehicle_sim.metrics import SPIN_REV_MAX, converged, net_turn_rev
@@ -211,3 +213,21 @@ def test_cli_names_the_followers_that_did_not_converge(tmp_path):
     for f in doc["followers"]:
         assert f["converged"] is False
         assert {"steady_net_turn_rev", "steady_leader_net_turn_rev"} <= set(f)
+
+
+def test_one_fleetcontrol_per_vessel_is_the_inprocess_loop_bit_for_bit():
+    """What the SITL autopilots run, one FleetControl per vessel (so each follower must find
+    out alone that its leader is a follower, (S3), and its hull, (S4)), against asv-run."""
+    scenario = load_scenario("robust-chain3-mic2004")
+    rec = run(scenario, DEFAULT, 5.0, DT)
+    fleets = [FleetControl(scenario, (v,), DEFAULT) for v in scenario.vessels]
+    dyn = Dynamics(scenario.model, scenario.perturbations)
+    x = previous = scenario.initial_states()
+    for k in range(len(rec.t_s)):
+        np.testing.assert_array_equal(x, rec.states[k])
+        tau = np.zeros((len(scenario.vessels), 2))
+        for i, (v, fleet) in enumerate(zip(scenario.vessels, fleets, strict=True)):
+            leader = previous[[scenario.index[v.leader]], :2] if v.is_follower else np.zeros((0, 2))
+            tau[i] = fleet.step(x[[i]], leader, DT).tau[0]
+        np.testing.assert_array_equal(tau, rec.tau[k])
+        previous, x = x, dyn.rk4_step(k * DT, x, tau, DT)
