@@ -25,7 +25,7 @@ ran the SITL lockstep faster (7.3/7.0/6.5x against 5.8/5.6/5.6x real time, alter
 zenoh issue #1024 is a reconnection bug of the same transport.
 
 With `faults` set, the leader's samples go through a seeded
-`vehicle_sim.faults.FaultInjector` as they arrive (loss, duplication, reordering,
+`vehicle_sim.wire.faults.FaultInjector` as they arrive (loss, duplication, reordering,
 delay of the measurements). In lockstep a lost sample of step k − 1 makes the
 follower wait `lockstep_wait_s` and then use the newest one it has (counted as a
 stale measurement).
@@ -52,8 +52,8 @@ from dataclasses import dataclass
 
 import zenoh
 
-from vehicle_sim.errors import ConfigError
-from vehicle_sim.faults import FaultInjector, LinkFaults
+from vehicle_sim.base.errors import ConfigError
+from vehicle_sim.wire.faults import FaultInjector, LinkFaults
 
 log = logging.getLogger("asv-autopilot.bus")
 ZENOH_PORT_BASE = 7447
@@ -73,6 +73,8 @@ def alive_key(vessel_id: int) -> str:
 
 @dataclass(frozen=True)
 class BusConfig:
+    """How a vessel's Zenoh session joins the fleet: peer or client, endpoints, lease."""
+
     mode: str = "peer"  # "peer", or "client" of a router
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
@@ -83,6 +85,8 @@ class BusConfig:
 
 @dataclass(frozen=True)
 class LeaderSample:
+    """One position of the leader as published on `fleet/<id>/position`: never a velocity."""
+
     time_usec: int
     north_m: float
     east_m: float
@@ -225,7 +229,7 @@ class FleetBus:
         """The leader's position at exactly `time_usec`, waiting up to wait_s while it is alive."""
         now = time.monotonic()
         deadline = now + wait_s
-        spin_until = now + min(self.spin_s, wait_s)  # see vehicle_sim.spin_wait
+        spin_until = now + min(self.spin_s, wait_s)  # see vehicle_sim.base.spin_wait
         pause, longest = self.POLL_S
         while True:
             self._drain()

@@ -11,31 +11,37 @@ import sys
 from pathlib import Path
 
 from autopilot.bus import ZENOH_PORT_BASE, BusConfig, FleetBus
-from autopilot.gains import gains_by_name
-from autopilot.link import GCS_ADDRESS, GCS_PORT_BASE, GroundLink, SimulatorLink
+from autopilot.gains import add_gains_option, gains_by_name
+from autopilot.link import GroundLink, SimulatorLink
 from autopilot.vehicle_interface import GeoOrigin
 from autopilot.vessel import AutopilotConfig, VesselAutopilot
-from vehicle_sim.cli_common import (
-    add_scenario_options,
+from vehicle_sim.base.cli_common import (
     add_spin_option,
     finite_float,
     port_number,
     positive_float,
     run_main,
-    scenario_from_args,
     spin_seconds,
     udp_address,
 )
-from vehicle_sim.errors import ConfigError
-from vehicle_sim.faults import LinkFaults
-from vehicle_sim.signing import read_key_file
-from vehicle_sim.sitl_protocol import AUTOPILOT_COMPONENT_ID, SIM_PORT_BASE, new_codec
+from vehicle_sim.base.errors import ConfigError
+from vehicle_sim.plant.scenario_options import add_scenario_options, scenario_from_args
+from vehicle_sim.wire.faults import LinkFaults
+from vehicle_sim.wire.signing import read_key_file
+from vehicle_sim.wire.sitl_protocol import (
+    AUTOPILOT_COMPONENT_ID,
+    GCS_ADDRESS,
+    GCS_PORT_BASE,
+    SIM_PORT_BASE,
+    new_codec,
+)
 
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="asv-autopilot", description="Autopilot of one vessel.")
     p.add_argument("--id", type=int, required=True, help="vessel id (= MAVLink system id)")
     add_scenario_options(p, duration=False)
+    add_gains_option(p)
     p.add_argument("--host", default="127.0.0.1", help="simulator address (127.0.0.1)")
     p.add_argument("--sim-port-base", type=port_number, default=SIM_PORT_BASE)
     p.add_argument("--realtime", action="store_true", help="simulator in real-time mode")

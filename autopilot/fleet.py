@@ -25,16 +25,19 @@ from numba import njit
 from autopilot.formation_controller import FormationController, FormationOutput, FormationState
 from autopilot.gains import FormationGains, LeaderGains
 from autopilot.leader import LeaderAutopilot, LeaderOutput, LeaderState, PathGeometry
-from autopilot.los import los_measurement, wrap
-from vehicle_sim.errors import ConfigError
-from vehicle_sim.model import ActuatorLimits, FloatArray
-from vehicle_sim.scenario import ControllerKind, Scenario, VesselSpec
+from vehicle_sim.base.arrays import FloatArray
+from vehicle_sim.base.errors import ConfigError
+from vehicle_sim.plant.los import los_measurement, wrap
+from vehicle_sim.plant.model import ActuatorLimits
+from vehicle_sim.plant.scenario import ControllerKind, Scenario, VesselSpec
 
 _NO_NOISE = np.zeros((0, 2))  # s_noise when there is none (empty: never written)
 
 
 @dataclass(frozen=True)
 class FleetStep:
+    """What one control step of the fleet gives: the commands and what they were computed from."""
+
     tau: FloatArray  # (N, 2) for the vessels in `FleetControl.vessels` order
     followers: FormationOutput | None
     s: FloatArray  # (F, 2) the LOS measurement used

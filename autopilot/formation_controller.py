@@ -39,8 +39,9 @@ import numpy as np
 from numba import njit
 
 from autopilot.gains import FormationGains
-from autopilot.los import wrap
-from vehicle_sim.model import ActuatorLimits, FloatArray, ModelParams, VesselModel, hull_force
+from vehicle_sim.base.arrays import FloatArray, IntArray
+from vehicle_sim.plant.los import wrap
+from vehicle_sim.plant.model import ActuatorLimits, ModelParams, VesselModel, hull_force
 
 XI_DIM = 8  # ξ = [u, v, r, u_e, r_e, u̇_d, ṙ_d, 1] of (38)
 
@@ -457,7 +458,7 @@ class FormationController:
         nu: FloatArray,
         s: FloatArray,
         s_c: FloatArray,
-        vessel_ids: FloatArray,
+        vessel_ids: IntArray,
     ) -> FormationState:
         """Start in the measured geometry, filters at their first virtual controls.
 

@@ -6,14 +6,17 @@ ours and documented here and in the README. `default` is the shipped tuning.
 
 from __future__ import annotations
 
+import argparse
 import math
 from dataclasses import dataclass, fields, replace
 
-from vehicle_sim.errors import ConfigError
+from vehicle_sim.base.errors import ConfigError
 
 
 @dataclass(frozen=True)
 class FormationGains:
+    """The gains of the follower laws (19)-(44), (54) and (O1)-(O4); presets `PAPER`, `DEFAULT`."""
+
     # Command filter s_d = c/(s + c)·s_c (Section V).
     command_filter_c: float
     # Kinematic law (19) and adaptive law (20).
@@ -126,10 +129,16 @@ PRESETS: dict[str, FormationGains] = {"paper": PAPER, "default": DEFAULT}
 
 
 def gains_by_name(name: str) -> FormationGains:
+    """The preset called `name` ("default" or "paper"); an unknown name is a ConfigError."""
     try:
         return PRESETS[name]
     except KeyError:
         raise ConfigError(f"unknown gain preset {name!r} (known: {', '.join(PRESETS)})") from None
+
+
+def add_gains_option(p: argparse.ArgumentParser) -> None:
+    """--gains: the preset of every follower's law (the console scripts that run a law)."""
+    p.add_argument("--gains", default="default", choices=sorted(PRESETS), help="(default)")
 
 
 @dataclass(frozen=True)

@@ -20,43 +20,10 @@ import numpy as np
 from numba import njit
 
 from autopilot.gains import LeaderGains
-from autopilot.los import wrap
-from vehicle_sim.model import ActuatorLimits, FloatArray, VesselModel, damping
-
-
-@dataclass(frozen=True)
-class LinePath:
-    """Straight line along the initial heading."""
-
-    speed_m_s: float
-
-
-@dataclass(frozen=True)
-class SinePath:
-    """Sinusoid about the initial heading: offset A·sin(2π·a/λ) to starboard."""
-
-    speed_m_s: float
-    amplitude_m: float
-    wavelength_m: float
-
-
-@dataclass(frozen=True)
-class CirclePath:
-    """Circle tangent to the initial heading; clockwise (turning to starboard) if radius > 0."""
-
-    speed_m_s: float
-    radius_m: float
-
-
-@dataclass(frozen=True)
-class WaypointPath:
-    """Polyline from the start position through NED waypoints, then straight on."""
-
-    speed_m_s: float
-    waypoints_ne: tuple[tuple[float, float], ...]
-
-
-Path = LinePath | SinePath | CirclePath | WaypointPath
+from vehicle_sim.base.arrays import FloatArray, IntArray
+from vehicle_sim.plant.los import wrap
+from vehicle_sim.plant.model import ActuatorLimits, VesselModel, damping
+from vehicle_sim.plant.paths import CirclePath, Path, SinePath, WaypointPath
 
 _LINE, _SINE, _CIRCLE, _WAYPOINTS = 0, 1, 2, 3
 
@@ -107,13 +74,13 @@ class PathGeometry:
 class LeaderKernel(NamedTuple):
     """The constants of L leaders' autopilots, as the compiled step takes them."""
 
-    kind: FloatArray  # (L,) _LINE, _SINE, _CIRCLE or _WAYPOINTS
+    kind: IntArray  # (L,) _LINE, _SINE, _CIRCLE or _WAYPOINTS
     speed: FloatArray  # (L,) path speed U, m/s
     shape: FloatArray  # (L, 2)
     p0: FloatArray  # (L, 2)
     t0: FloatArray  # (L, 2)
     n0: FloatArray  # (L, 2)
-    segments: FloatArray  # (L,)
+    segments: IntArray  # (L,)
     points: FloatArray  # (L, W + 1, 2)
     seg_dir: FloatArray  # (L, W, 2)
     cum: FloatArray  # (L, W + 1)
@@ -213,6 +180,8 @@ def leader_kernel(
 
 @dataclass(frozen=True)
 class LeaderState:
+    """The leader autopilots' own states: path parameter and the two integrators."""
+
     path_param: FloatArray  # (L,) a
     surge_integral: FloatArray  # (L,) ∫(U − u) dt, m
     heading_integral: FloatArray  # (L,) ∫ψ_e dt, rad·s
@@ -224,6 +193,8 @@ class LeaderState:
 
 @dataclass(frozen=True)
 class LeaderOutput:
+    """What one step of the leader autopilots gives: the command and its guidance terms."""
+
     tau: FloatArray  # (L, 2)
     heading_ref_rad: FloatArray  # (L,)
     cross_track_m: FloatArray  # (L,)

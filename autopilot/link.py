@@ -12,7 +12,7 @@ vessel's telemetry to the ground-station address (127.0.0.1:14550, the GCS
 convention) and to every address that sent it a valid MAVLink packet in the last
 PEER_EXPIRY_S seconds, so a GCS can also connect to the vessel's port
 (`mavproxy.py --master=udpout:127.0.0.1:14560`). What it receives goes to
-`autopilot.vehicle_interface`. With a signing key (`vehicle_sim.signing`) it signs
+`autopilot.vehicle_interface`. With a signing key (`vehicle_sim.wire.signing`) it signs
 everything it sends and takes only correctly signed, new messages: anything else is
 counted by reason, logged once, never answered, and its sender is not a peer.
 """
@@ -23,10 +23,11 @@ import logging
 import socket
 import time
 
-from vehicle_sim.model import ActuatorLimits
-from vehicle_sim.signing import LinkSigning
-from vehicle_sim.sim_link import MAX_DATAGRAM, bind_udp
-from vehicle_sim.sitl_protocol import (
+from vehicle_sim.base.spin_wait import SpinPoller
+from vehicle_sim.base.udp import MAX_DATAGRAM, bind_udp
+from vehicle_sim.plant.model import ActuatorLimits
+from vehicle_sim.wire.signing import LinkSigning
+from vehicle_sim.wire.sitl_protocol import (
     AUTOPILOT_COMPONENT_ID,
     SIM_SYSTEM_ID,
     ActuatorFrame,
@@ -41,15 +42,14 @@ from vehicle_sim.sitl_protocol import (
     new_codec,
     parse_datagram,
 )
-from vehicle_sim.spin_wait import SpinPoller
 
 log = logging.getLogger("asv-autopilot.link")
-GCS_PORT_BASE = 14560  # vessel at index i of the scenario: GCS_PORT_BASE + i
-GCS_ADDRESS = ("127.0.0.1", 14550)  # where ground stations listen by convention
 PEER_EXPIRY_S = 10.0
 
 
 class SimulatorLink:
+    """The autopilot's MAVLink link to the simulator: states in, actuator commands out."""
+
     def __init__(
         self,
         host: str,
@@ -68,7 +68,7 @@ class SimulatorLink:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((host, 0))
         self.sock.setblocking(False)
-        self._poller = SpinPoller([self.sock], spin_s)  # see vehicle_sim.spin_wait
+        self._poller = SpinPoller([self.sock], spin_s)  # see vehicle_sim.base.spin_wait
 
     def close(self) -> None:
         self.sock.close()

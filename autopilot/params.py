@@ -25,8 +25,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 from autopilot.gains import FormationGains
-from vehicle_sim.errors import ConfigError
-from vehicle_sim.model import ActuatorLimits
+from vehicle_sim.base.errors import ConfigError
+from vehicle_sim.plant.model import ActuatorLimits
 
 GCS_FS_CONTINUE = 0  # GCS_FS_ACTION: keep going
 GCS_FS_HOLD = 1  # GCS_FS_ACTION: switch to HOLD (zero thrust)
@@ -48,6 +48,8 @@ class VesselSettings:
 
 @dataclass(frozen=True)
 class ParamSpec:
+    """One parameter of the PARAM protocol: its name, range and how it reads/writes the settings."""
+
     name: str
     minimum: float
     maximum: float
@@ -58,6 +60,8 @@ class ParamSpec:
 
 @dataclass(frozen=True)
 class SetResult:
+    """The outcome of a PARAM_SET: accepted or not (and why), and the settings now in force."""
+
     accepted: bool
     settings: VesselSettings  # the settings now in force (unchanged when refused)
     reason: str = ""

@@ -9,17 +9,22 @@ import signal
 import sys
 
 from autopilot.bus import ZENOH_PORT_BASE, run_router
-from vehicle_sim.cli_common import run_main
+from vehicle_sim.base.cli_common import run_main
 
 
-def _main(argv: list[str] | None) -> int:
+def parser() -> argparse.ArgumentParser:
+    """asv-router's options."""
     p = argparse.ArgumentParser(prog="asv-router", description="Zenoh router for the fleet bus.")
     p.add_argument(
         "--listen",
         action="append",
         help=f"endpoint (default tcp/127.0.0.1:{ZENOH_PORT_BASE - 1})",
     )
-    args = p.parse_args(argv)
+    return p
+
+
+def _main(argv: list[str] | None) -> int:
+    args = parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     listen = tuple(args.listen or [f"tcp/127.0.0.1:{ZENOH_PORT_BASE - 1}"])
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # as Ctrl-C: the session closes

@@ -5,7 +5,7 @@ autopilot `autopilot.vessel` carries the requests out). What a vessel sends:
 
 - HEARTBEAT (1 Hz and on every mode change): MAV_TYPE_SURFACE_BOAT,
   MAV_AUTOPILOT_GENERIC, base_mode CUSTOM_MODE_ENABLED | SAFETY_ARMED when armed,
-  custom_mode from `autopilot.modes`, system_status STANDBY (disarmed), ACTIVE
+  custom_mode from `vehicle_sim.wire.modes`, system_status STANDBY (disarmed), ACTIVE
   (armed) or CRITICAL (FAILSAFE);
 - SYS_STATUS (1 Hz); ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT and, for a
   follower, NAMED_VALUE_FLOAT rho_err (ρ − ρ_d, m), lam_err (λ − λ_d, rad), nn_u,
@@ -25,10 +25,10 @@ from dataclasses import dataclass
 
 from pymavlink import mavextra
 
-from autopilot.modes import Mode
 from autopilot.params import ParamTable, VesselSettings
-from vehicle_sim.model import FloatArray
-from vehicle_sim.sitl_protocol import encode_heartbeat, encode_statustext, mavlink
+from vehicle_sim.base.arrays import FloatArray
+from vehicle_sim.wire.modes import Mode
+from vehicle_sim.wire.sitl_protocol import encode_heartbeat, encode_statustext, mavlink
 
 # The sensors a ground station checks in SYS_STATUS (MAVProxy warns of a fence breach
 # unless the geofence reads healthy): all present, enabled and healthy in simulation.
@@ -68,29 +68,37 @@ class Telemetry:
 
 @dataclass(frozen=True)
 class ArmRequest:
+    """A ground station's arm or disarm command for this vessel."""
+
     arm: bool
     command: int  # what to acknowledge: MAV_CMD_COMPONENT_ARM_DISARM
 
 
 @dataclass(frozen=True)
 class ModeRequest:
+    """A ground station's mode change for this vessel (custom_mode to validate)."""
+
     mode: int  # custom_mode asked for (validated by the autopilot)
     command: int  # MAV_CMD_DO_SET_MODE, or the SET_MODE message id
 
 
 @dataclass(frozen=True)
 class ParamListRequest:
-    pass
+    """PARAM_REQUEST_LIST: stream every parameter."""
 
 
 @dataclass(frozen=True)
 class ParamReadRequest:
+    """PARAM_REQUEST_READ of one parameter, by name or (name empty) by index."""
+
     name: str
     index: int
 
 
 @dataclass(frozen=True)
 class ParamSetRequest:
+    """PARAM_SET of one parameter; always answered with the value in force."""
+
     name: str
     value: float
 

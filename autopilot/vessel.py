@@ -5,7 +5,7 @@ The loop is written against small interfaces, the simulator link, the fleet bus
 and the ground-station link, so that tests can drive it with in-memory fakes;
 the process (`autopilot.cli`) gives it the real UDP links and Zenoh bus.
 
-Modes (`autopilot.modes`, the custom_mode of the HEARTBEAT): a vessel boots
+Modes (`vehicle_sim.wire.modes`, the custom_mode of the HEARTBEAT): a vessel boots
 DISARMED (zero thrust) in its natural mode, LEADER_PATH for a leader, FORMATION
 for a follower, and moves once a ground station arms it (or `armed_at_start`,
 ArduPilot's ARMING_REQUIRE = 0). HOLD gives zero thrust. FAILSAFE: a follower in
@@ -34,7 +34,6 @@ import numpy as np
 from autopilot.bus import LeaderSample
 from autopilot.fleet import FleetControl, FleetStep
 from autopilot.gains import FormationGains
-from autopilot.modes import Mode
 from autopilot.params import GCS_FS_HOLD, ParamTable, VesselSettings
 from autopilot.vehicle_interface import (
     ArmRequest,
@@ -49,8 +48,9 @@ from autopilot.vehicle_interface import (
     VehicleInterface,
     decode_request,
 )
-from vehicle_sim.scenario import Scenario
-from vehicle_sim.sitl_protocol import ActuatorFrame, LinkStats, StateFrame, mavlink
+from vehicle_sim.plant.scenario import Scenario
+from vehicle_sim.wire.modes import Mode
+from vehicle_sim.wire.sitl_protocol import ActuatorFrame, LinkStats, StateFrame, mavlink
 
 log = logging.getLogger("asv-autopilot")
 ACTIVE_MODES = (Mode.FORMATION, Mode.LEADER_PATH)
@@ -59,6 +59,8 @@ GROUND_SERVICE_S = 0.005  # wall s between services of the ground link, heartbea
 
 
 class Link(Protocol):
+    """The simulator link as the autopilot uses it (`autopilot.link.SimulatorLink`, or a mock)."""
+
     def receive_state(self, timeout_s: float) -> StateFrame | None: ...
     def send_actuators(self, frame: ActuatorFrame) -> None: ...
     def send_heartbeat(self, armed: bool, custom_mode: int = 0) -> None: ...
@@ -66,6 +68,8 @@ class Link(Protocol):
 
 
 class Ground(Protocol):
+    """The ground-station link as the autopilot uses it (`autopilot.link.GroundLink`, or a mock)."""
+
     codec: mavlink.MAVLink
     stats: LinkStats
 
@@ -75,6 +79,8 @@ class Ground(Protocol):
 
 
 class Bus(Protocol):
+    """The inter-vessel bus as the autopilot uses it (`autopilot.bus.FleetBus`, or a mock)."""
+
     @property
     def leader_alive(self) -> bool: ...
     @property
@@ -88,6 +94,8 @@ class Bus(Protocol):
 
 @dataclass(frozen=True)
 class AutopilotConfig:
+    """How one autopilot process runs: step, clock, failsafe timeouts and telemetry rates."""
+
     dt_s: float = 0.01
     lockstep: bool = True
     leader_timeout_s: float = 1.0  # wall s without leader positions before the failsafe
@@ -100,6 +108,12 @@ class AutopilotConfig:
 
 
 class VesselAutopilot:
+    """One vessel's autopilot: modes, failsafes and its control law, between its links.
+
+    Each `step` takes the state of one simulator step, answers it with actuator
+    commands and services the ground station; the links and the bus are the
+    `Link`, `Ground` and `Bus` protocols, so tests can run it against mocks."""
+
     def __init__(
         self,
         scenario: Scenario,

@@ -30,15 +30,21 @@ from rich.logging import RichHandler
 from rich.table import Table
 from rich.text import Text
 
-from autopilot.modes import Mode
 from gcs.commands import HELP, Command, CommandError, Start, parse
 from gcs.fleet_view import COLUMNS
 from gcs.link import GCS_PORT, GcsLink
 from gcs.station import Station
-from vehicle_sim.cli_common import output_dir, positive_float, positive_int, run_main, udp_address
-from vehicle_sim.errors import ConfigError
-from vehicle_sim.scenario import load_scenario
-from vehicle_sim.signing import read_key_file
+from vehicle_sim.base.cli_common import (
+    output_dir,
+    positive_float,
+    positive_int,
+    run_main,
+    udp_address,
+)
+from vehicle_sim.base.errors import ConfigError
+from vehicle_sim.plant.scenario import load_scenario
+from vehicle_sim.wire.modes import Mode
+from vehicle_sim.wire.signing import read_key_file
 
 if TYPE_CHECKING:
     from gcs.recording import TelemetryRecording

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from autopilot.modes import Mode
+from vehicle_sim.wire.modes import Mode
 
 HELP = """\
 arm <id|all>                       arm (thrust on, in the current mode)
@@ -32,18 +32,24 @@ class CommandError(ValueError):
 
 @dataclass(frozen=True)
 class Arm:
+    """`arm [ID]` / `disarm [ID]`: one vessel, or all."""
+
     target: int | None  # None: all
     arm: bool
 
 
 @dataclass(frozen=True)
 class SetMode:
+    """`mode MODE [ID]`: one vessel, or all."""
+
     target: int | None
     mode: Mode
 
 
 @dataclass(frozen=True)
 class ParamShow:
+    """`param show ID [NAME|PATTERN]`: read one parameter or list those matching."""
+
     target: int
     pattern: str  # a name, or an fnmatch pattern ("*" for all)
 
@@ -54,6 +60,8 @@ class ParamShow:
 
 @dataclass(frozen=True)
 class ParamSet:
+    """`param set [ID] NAME VALUE`: one vessel, or all."""
+
     target: int | None
     name: str
     value: float
@@ -61,22 +69,22 @@ class ParamSet:
 
 @dataclass(frozen=True)
 class Start:
-    pass
+    """`start`: arm every vessel in its boot mode."""
 
 
 @dataclass(frozen=True)
 class Stop:
-    pass
+    """`stop`: HOLD every vessel."""
 
 
 @dataclass(frozen=True)
 class Help:
-    pass
+    """`help`: the command list."""
 
 
 @dataclass(frozen=True)
 class Quit:
-    pass
+    """`quit`: leave the ground station."""
 
 
 Command = Arm | SetMode | ParamShow | ParamSet | Start | Stop | Help | Quit

@@ -13,8 +13,8 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 
-from autopilot.modes import Mode, mode_name
-from vehicle_sim.sitl_protocol import mavlink
+from vehicle_sim.wire.modes import Mode, mode_name
+from vehicle_sim.wire.sitl_protocol import mavlink
 
 LINK_LOST_S = 5.0  # no message for this long: the link is lost (4-5 missed heartbeats)
 COLUMNS = (

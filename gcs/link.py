@@ -13,7 +13,7 @@ clock + the raw packet, MAVProxy's format: `mavlogdump.py` reads it), flushed at
 the end of every poll so that a killed ground station leaves a readable tlog.
 Datagrams that are not MAVLink, messages from a system that sent no HEARTBEAT and
 HEARTBEATs of other ground stations are counted in `stats` and logged once. With a
-signing key (`vehicle_sim.signing`) everything sent is signed and only correctly
+signing key (`vehicle_sim.wire.signing`) everything sent is signed and only correctly
 signed, new messages are taken (and written to the tlog); the others are counted by
 reason and logged once, as ArduPilot and MAVProxy do.
 """
@@ -29,15 +29,15 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from autopilot.link import GCS_ADDRESS
-from autopilot.modes import Mode
 from gcs.fleet_view import ParamTable, VehicleView, changes, text_field, updated
-from vehicle_sim.closable import Closable
-from vehicle_sim.errors import ConfigError
-from vehicle_sim.signing import LinkSigning
-from vehicle_sim.sim_link import MAX_DATAGRAM, bind_udp
-from vehicle_sim.sitl_protocol import (
+from vehicle_sim.base.closable import Closable
+from vehicle_sim.base.errors import ConfigError
+from vehicle_sim.base.udp import MAX_DATAGRAM, bind_udp
+from vehicle_sim.wire.modes import Mode
+from vehicle_sim.wire.signing import LinkSigning
+from vehicle_sim.wire.sitl_protocol import (
     AUTOPILOT_COMPONENT_ID,
+    GCS_ADDRESS,
     LinkStats,
     mavlink,
     new_codec,

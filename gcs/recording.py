@@ -2,7 +2,7 @@
 followers' controllers know, from their telemetry, into a Rerun file of its own.
 
 `TelemetryRecording.handle(msg)` takes every message of a vehicle the ground station
-knows (`GcsLink`'s `on_message`) and writes, through `vehicle_sim.recording`'s
+knows (`GcsLink`'s `on_message`) and writes, through `vehicle_sim.output.recording`'s
 `FormationRecorder` (the module that imports rerun), per follower of the scenario and at
 its simulated time time_boot_ms / 1000 (`sim_time`, as the simulator's recording):
 
@@ -41,11 +41,11 @@ from pathlib import Path
 import numpy as np
 
 from gcs.fleet_view import text_field
-from vehicle_sim.closable import Closable
-from vehicle_sim.interrupts import interrupts_deferred
-from vehicle_sim.recording import FormationRecorder
-from vehicle_sim.scenario import Scenario
-from vehicle_sim.sitl_protocol import mavlink
+from vehicle_sim.base.closable import Closable
+from vehicle_sim.base.interrupts import interrupts_deferred
+from vehicle_sim.output.recording import FormationRecorder
+from vehicle_sim.plant.scenario import Scenario
+from vehicle_sim.wire.sitl_protocol import mavlink
 
 log = logging.getLogger("asv-gcs")
 

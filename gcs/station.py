@@ -16,7 +16,6 @@ import logging
 from collections import deque
 from collections.abc import Callable, Sequence
 
-from autopilot.modes import Mode
 from gcs.commands import (
     HELP,
     Arm,
@@ -40,6 +39,7 @@ from gcs.link import (
     arm_request,
     mode_request,
 )
+from vehicle_sim.wire.modes import Mode
 
 log = logging.getLogger("asv-gcs")
 

@@ -32,12 +32,12 @@ from pathlib import Path
 import numpy as np
 
 from autopilot.gains import FormationGains, LeaderGains, gains_by_name
-from autopilot.leader import LinePath
-from vehicle_sim.batch import Vary, make_variants, run_batch
-from vehicle_sim.inprocess import ClosedLoop, Records, RunSpec, run
-from vehicle_sim.model import DO_PAN, ActuatorLimits, Perturbations, VesselModel
-from vehicle_sim.scenario import ControllerKind, Scenario, VesselSpec, load_scenario
-from vehicle_sim.spin_wait import SpinPoller
+from vehicle_sim.base.spin_wait import SpinPoller
+from vehicle_sim.plant.model import DO_PAN, ActuatorLimits, Perturbations, VesselModel
+from vehicle_sim.plant.paths import LinePath
+from vehicle_sim.plant.scenario import ControllerKind, Scenario, VesselSpec, load_scenario
+from vehicle_sim.runs.batch import Vary, make_variants, run_batch
+from vehicle_sim.runs.inprocess import ClosedLoop, Records, RunSpec, run
 
 DT = 0.01
 BASELINE_TOLERANCE = 1e-9  # max |state difference| (m, rad, m/s, rad/s) baseline vs kernels
@@ -400,7 +400,7 @@ def in_child(name: str, quick: bool) -> dict[str, float]:
 def bench_udp_floor(round_trips: int, spin: bool) -> float:
     """Median µs of a 64-byte UDP round trip between two Python processes on 127.0.0.1,
     both blocking in recv, or (spin) both polling with sched_yield() in between, as
-    the lockstep stack does (vehicle_sim.spin_wait)."""
+    the lockstep stack does (vehicle_sim.base.spin_wait)."""
     echo = subprocess.Popen(
         [sys.executable, "-c", _ECHO, "spin" if spin else "block"],
         stdout=subprocess.PIPE,
@@ -430,7 +430,7 @@ def bench_udp_floor(round_trips: int, spin: bool) -> float:
 
 _ECHO = """
 import socket, sys
-from vehicle_sim.spin_wait import SpinPoller
+from vehicle_sim.base.spin_wait import SpinPoller
 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 s.bind(("127.0.0.1", 0))
 poller = SpinPoller([s], 2.0 if sys.argv[1] == "spin" else 0.0)
@@ -483,7 +483,7 @@ def bench_sitl(
         cmd = [
             sys.executable,
             "-m",
-            "vehicle_sim.launch",
+            "vehicle_sim.sitl.launch",
             "--scenario",
             str(path),
             "--duration",

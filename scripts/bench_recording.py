@@ -7,12 +7,12 @@ Prints a table and writes bench_recording.json.
 
 Side by side in one run, `paper-line` (5 vessels, 100 s at dt 0.01 s):
 
-- in-process: the closed loop (`vehicle_sim.inprocess.run`) with and without the
+- in-process: the closed loop (`vehicle_sim.runs.inprocess.run`) with and without the
   recorder (`asv-run`'s calls: log_plant + log_followers of the whole run, close),
   repeated and interleaved, medians; and log_plant in 1-s chunks as the SITL
   simulator calls it; the size of each .rrd;
 - `asv-run --no-figures` as a process, with and without `--no-rrd` (imports, numba
-  cache, CSV and metrics included), and the time to import vehicle_sim.recording (that
+  cache, CSV and metrics included), and the time to import vehicle_sim.output.recording (that
   is rerun) in a fresh process, paid by every asv-run and asv-sim, --no-rrd or not;
 - the SITL stack (`asv-sitl`, lockstep): the simulator's wall time inside the recorder
   (every log_plant call ends with a flush, so rerun's encoding and writing happen
@@ -33,9 +33,11 @@ from pathlib import Path
 import numpy as np
 
 from autopilot.gains import gains_by_name
-from vehicle_sim.inprocess import RunRecord, run
-from vehicle_sim.recording import RRD_NAME, FormationRecorder, log_run
-from vehicle_sim.scenario import Scenario, load_scenario
+from vehicle_sim.output.recording import FormationRecorder
+from vehicle_sim.output.rerun_cli import RRD_NAME
+from vehicle_sim.plant.scenario import Scenario, load_scenario
+from vehicle_sim.runs.inprocess import RunRecord, run
+from vehicle_sim.runs.run_cli import log_run
 
 SCENARIO = "paper-line"
 DT_S = 0.01
@@ -85,15 +87,16 @@ def bench_in_process(duration_s: float, repeats: int, tmp: Path) -> dict[str, fl
 
 _IMPORT_RECORDING = """
 import time
-import autopilot.los, vehicle_sim.errors, vehicle_sim.model, vehicle_sim.scenario
+import vehicle_sim.base.errors, vehicle_sim.plant.los, vehicle_sim.plant.model
+import vehicle_sim.plant.scenario
 start = time.perf_counter()
-import vehicle_sim.recording
+import vehicle_sim.output.recording
 print(time.perf_counter() - start)
 """
 
 
 def _asv_run(duration_s: float, out: Path, *extra: str) -> float:
-    cmd = [sys.executable, "-m", "vehicle_sim.run_cli", "--scenario", SCENARIO]
+    cmd = [sys.executable, "-m", "vehicle_sim.runs.run_cli", "--scenario", SCENARIO]
     cmd += ["--duration", str(duration_s), "--out", str(out), "--no-figures", "--quiet", *extra]
     start = time.perf_counter()
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, timeout=600)
@@ -124,7 +127,7 @@ def bench_asv_run(duration_s: float, repeats: int, tmp: Path) -> dict[str, float
 
 def bench_sitl(duration_s: float, port_base: int, tmp: Path) -> dict[str, float]:
     out = tmp / "sitl"
-    cmd = [sys.executable, "-m", "vehicle_sim.launch", "--scenario", SCENARIO]
+    cmd = [sys.executable, "-m", "vehicle_sim.sitl.launch", "--scenario", SCENARIO]
     cmd += ["--duration", str(duration_s), "--out", str(out), "--quiet"]
     cmd += ["--sim-port-base", str(port_base), "--zenoh-port-base", str(port_base + 100)]
     cmd += ["--gcs-port", str(port_base + 200), "--gcs-port-base", str(port_base + 210)]
@@ -178,7 +181,7 @@ def main() -> int:
         ("asv-run --no-figures --no-rrd (s)", f"{r['asv_run_no_rrd_wall_s']:.2f}"),
         ("  recording overhead (%)", f"{r['asv_run_overhead_pct']:.1f}"),
         ("  formation.rrd (MB)", f"{r['asv_run_rrd_mb']:.1f}"),
-        ("import vehicle_sim.recording (s)", f"{r['recording_import_s']:.2f}"),
+        ("import vehicle_sim.output.recording (s)", f"{r['recording_import_s']:.2f}"),
     ]
     if "sitl_wall_s" in r:
         rows += [

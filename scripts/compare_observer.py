@@ -27,12 +27,12 @@ from pathlib import Path
 import numpy as np
 
 from autopilot.gains import DEFAULT
-from vehicle_sim import figures
-from vehicle_sim.cli_common import output_dir, positive_float
-from vehicle_sim.inprocess import MeasurementNoise, RunRecord, run
-from vehicle_sim.metrics import FollowerMetrics
-from vehicle_sim.run_output import fleet_metrics
-from vehicle_sim.scenario import ControllerKind, Scenario, load_scenario, parse_scenario
+from vehicle_sim.base.cli_common import output_dir, positive_float
+from vehicle_sim.output.metrics import FollowerMetrics
+from vehicle_sim.output.run_output import fleet_metrics
+from vehicle_sim.plant.scenario import ControllerKind, Scenario, load_scenario, parse_scenario
+from vehicle_sim.runs import figures
+from vehicle_sim.runs.inprocess import MeasurementNoise, RunRecord, run
 
 LAWS = (ControllerKind.NN_DSC, ControllerKind.NN_DSC_OBSERVER)
 SPEEDS_M_S = (0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.6)

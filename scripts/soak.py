@@ -23,9 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from vehicle_sim.cli_common import positive_float
-from vehicle_sim.scenario import load_scenario
-from vehicle_sim.sitl_protocol import SIM_PORT_BASE
+from vehicle_sim.base.cli_common import positive_float
+from vehicle_sim.plant.scenario import load_scenario
+from vehicle_sim.wire.sitl_protocol import SIM_PORT_BASE
 
 # What asv-autopilot's last log line says (see autopilot/cli.py)
 FINAL = re.compile(
@@ -109,7 +109,7 @@ def main() -> int:
     cmd = [
         sys.executable,
         "-m",
-        "vehicle_sim.launch",
+        "vehicle_sim.sitl.launch",
         "--scenario",
         args.scenario,
         "--duration",

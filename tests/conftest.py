@@ -1,12 +1,6 @@
-"""Shared pytest configuration: the `e2e` marker and the SITL process-stack fixture."""
+"""Shared pytest configuration: the SITL process-stack fixtures (the `e2e` marker is
+declared in pyproject.toml, and pytest runs with --strict-markers)."""
 
 from __future__ import annotations
 
 from sitl_helpers import sitl_stack, warm_jit_cache  # noqa: F401  (fixtures for every module)
-
-
-def pytest_configure(config):
-    config.addinivalue_line(
-        "markers",
-        "e2e: end-to-end SITL tests with real processes, UDP sockets and Zenoh sessions",
-    )

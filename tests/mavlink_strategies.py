@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
-from vehicle_sim.sitl_protocol import mavlink, new_codec, parse_datagram
+from vehicle_sim.wire.sitl_protocol import mavlink, new_codec, parse_datagram
 
 MESSAGE_CLASSES = tuple(sorted(mavlink.mavlink_map.values(), key=lambda c: c.id))
 CLASS_BY_NAME = {c.msgname: c for c in MESSAGE_CLASSES}

@@ -33,6 +33,8 @@ TCP_STATES = {
 
 @dataclass(frozen=True)
 class InetSocket:
+    """One row of /proc/<pid>/net/{tcp,udp}[6] belonging to a process."""
+
     pid: int
     table: str  # "tcp", "udp6", ...
     local: tuple[str, int]
@@ -58,6 +60,8 @@ class InetSocket:
 
 @dataclass(frozen=True)
 class ProcessSockets:
+    """Every socket a process holds: internet ones in detail, others by kind."""
+
     pid: int
     inet: tuple[InetSocket, ...]
     other: dict[int, str]  # inode -> "unix", "netlink", "packet" or "unknown"

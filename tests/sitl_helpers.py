@@ -32,10 +32,10 @@ except ImportError:  # not a dependency of the project: fall back on pgrep
 
 from autopilot.fleet import FleetControl
 from autopilot.gains import gains_by_name
-from vehicle_sim import inprocess
-from vehicle_sim.metrics import position_errors
-from vehicle_sim.run_output import read_trajectories_csv
-from vehicle_sim.scenario import Scenario, load_scenario
+from vehicle_sim.output.metrics import position_errors
+from vehicle_sim.output.run_output import read_trajectories_csv
+from vehicle_sim.plant.scenario import Scenario, load_scenario
+from vehicle_sim.runs import inprocess
 
 HOST = "127.0.0.1"
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -119,7 +119,7 @@ def sitl_command(out: Path, duration_s: float, ports: Ports, *extra: str) -> lis
     return [
         sys.executable,
         "-m",
-        "vehicle_sim.launch",
+        "vehicle_sim.sitl.launch",
         "--scenario",
         "paper-line",
         "--duration",
@@ -204,6 +204,8 @@ def wait_in_lockstep(sim_log: Path, vessel_ids: Sequence[int], timeout_s: float)
 
 @dataclass
 class Proc:
+    """A child process of a test, with its stdout lines as they come."""
+
     name: str
     popen: subprocess.Popen
     log: Path
@@ -326,7 +328,7 @@ class SitlStack:
     ) -> Proc:
         return self.start(
             name,
-            "vehicle_sim.sim_cli",
+            "vehicle_sim.sitl.sim_cli",
             [
                 "--scenario",
                 self.scenario,
@@ -433,6 +435,8 @@ def warm_jit_cache() -> None:
 
 @dataclass
 class Finished:
+    """A command run to its end: its output and exit code."""
+
     args: list[str]
     returncode: int
     stdout: str

@@ -16,14 +16,14 @@ import pytest
 from autopilot.fleet import FleetControl
 from autopilot.formation_controller import FormationController
 from autopilot.gains import DEFAULT, PAPER
-from autopilot.los import wrap_angle
-from vehicle_sim.batch import BatchMetrics, Vary, make_variants, run_batch
-from vehicle_sim.dynamics import Dynamics
-from vehicle_sim.errors import ConfigError
-from vehicle_sim.inprocess import ClosedLoop, MeasurementNoise, Records, run
-from vehicle_sim.model import DO_PAN, ActuatorLimits, DisturbanceVariant, Perturbations
-from vehicle_sim.run_output import fleet_metrics
-from vehicle_sim.scenario import ControllerKind, load_scenario
+from vehicle_sim.base.errors import ConfigError
+from vehicle_sim.output.run_output import fleet_metrics
+from vehicle_sim.plant.dynamics import Dynamics
+from vehicle_sim.plant.los import wrap_angle
+from vehicle_sim.plant.model import DO_PAN, ActuatorLimits, DisturbanceVariant, Perturbations
+from vehicle_sim.plant.scenario import ControllerKind, load_scenario
+from vehicle_sim.runs.batch import BatchMetrics, Vary, make_variants, run_batch
+from vehicle_sim.runs.inprocess import ClosedLoop, MeasurementNoise, Records, run
 
 DT = 0.01
 METRICS = [f.name for f in dataclasses.fields(BatchMetrics)]
@@ -387,7 +387,7 @@ def test_set_command_rejects_bad_values():
 
 
 def asv_run(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
-    code = "import sys; from vehicle_sim.run_cli import main; sys.exit(main(sys.argv[1:]))"
+    code = "import sys; from vehicle_sim.runs.run_cli import main; sys.exit(main(sys.argv[1:]))"
     return subprocess.run(
         [sys.executable, "-c", code, *args], cwd=cwd, capture_output=True, text=True, timeout=300
     )

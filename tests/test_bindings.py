@@ -19,7 +19,7 @@ import pytest
 from proc_sockets import InetSocket, cmdline, descendants, process_sockets, python_module
 from sitl_helpers import Ports, port_plan, read_text, running, sitl_command, wait_no_leftovers
 
-from vehicle_sim.scenario import load_scenario
+from vehicle_sim.plant.scenario import load_scenario
 
 pytestmark = [pytest.mark.e2e, pytest.mark.usefixtures("warm_jit_cache")]
 
@@ -39,7 +39,7 @@ def stack_processes(launcher_pid: int) -> dict[int, str]:
     for pid in descendants(launcher_pid):
         module = python_module(pid) or "?"
         role = {
-            "vehicle_sim.sim_cli": "sim",
+            "vehicle_sim.sitl.sim_cli": "sim",
             "autopilot.router_cli": "router",
             "gcs.cli": "gcs",
         }.get(module, module)

@@ -7,10 +7,10 @@ import pytest
 
 from autopilot.fleet import FleetControl
 from autopilot.gains import DEFAULT
-from vehicle_sim.dynamics import Dynamics
-from vehicle_sim.inprocess import RunRecord, run
-from vehicle_sim.metrics import position_errors
-from vehicle_sim.scenario import ControllerKind, load_scenario, parse_scenario
+from vehicle_sim.output.metrics import position_errors
+from vehicle_sim.plant.dynamics import Dynamics
+from vehicle_sim.plant.scenario import ControllerKind, load_scenario, parse_scenario
+from vehicle_sim.runs.inprocess import RunRecord, run
 
 DT = 0.01
 
@@ -110,7 +110,7 @@ controller = "model-based"
 
 
 def run_fleet(scenario, gains, duration_s: float, dt_s: float = DT):
-    """The loop of vehicle_sim.inprocess.run, keeping FleetControl's outputs."""
+    """The loop of vehicle_sim.runs.inprocess.run, keeping FleetControl's outputs."""
     fleet = FleetControl(scenario, scenario.vessels, gains)
     dyn = Dynamics(scenario.model, scenario.perturbations)
     rows = [scenario.index[v.leader] for v in fleet.followers]

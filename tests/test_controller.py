@@ -11,11 +11,11 @@ import pytest
 from autopilot.fleet import FleetControl
 from autopilot.formation_controller import XI_DIM, FormationController
 from autopilot.gains import DEFAULT, PAPER, FormationGains, gains_by_name
-from autopilot.los import los_measurement, wrap_angle
-from vehicle_sim.dynamics import Dynamics
-from vehicle_sim.errors import ConfigError
-from vehicle_sim.model import DO_PAN, ActuatorLimits
-from vehicle_sim.scenario import load_scenario
+from vehicle_sim.base.errors import ConfigError
+from vehicle_sim.plant.dynamics import Dynamics
+from vehicle_sim.plant.los import los_measurement, wrap_angle
+from vehicle_sim.plant.model import DO_PAN, ActuatorLimits
+from vehicle_sim.plant.scenario import load_scenario
 
 # Section V: followers 1-4 at (0, 4), (0, −4), (0, 6), (0, −6); leader 5 at (4, 0)
 PAPER_FOLLOWERS_NE = np.array([[0.0, 4.0], [0.0, -4.0], [0.0, 6.0], [0.0, -6.0]])

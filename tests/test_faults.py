@@ -33,9 +33,9 @@ from sitl_helpers import (
 )
 
 from autopilot.gains import gains_by_name
-from vehicle_sim import inprocess
-from vehicle_sim.run_output import fleet_metrics, read_trajectories_csv
-from vehicle_sim.scenario import load_scenario
+from vehicle_sim.output.run_output import fleet_metrics, read_trajectories_csv
+from vehicle_sim.plant.scenario import load_scenario
+from vehicle_sim.runs import inprocess
 
 pytestmark = [pytest.mark.e2e, pytest.mark.usefixtures("warm_jit_cache")]
 

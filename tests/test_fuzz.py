@@ -59,11 +59,11 @@ from proc_sockets import process_sockets
 from sitl_helpers import Ports, Proc, SitlStack, port_plan, read_text, wait_in_lockstep
 
 from autopilot.gains import gains_by_name
-from autopilot.modes import Mode
 from autopilot.params import ParamSpec, ParamTable, VesselSettings
-from vehicle_sim.run_output import read_trajectories_csv
-from vehicle_sim.scenario import load_scenario
-from vehicle_sim.sitl_protocol import mavlink, new_codec, parse_datagram
+from vehicle_sim.output.run_output import read_trajectories_csv
+from vehicle_sim.plant.scenario import load_scenario
+from vehicle_sim.wire.modes import Mode
+from vehicle_sim.wire.sitl_protocol import mavlink, new_codec, parse_datagram
 
 pytestmark = [pytest.mark.e2e, pytest.mark.usefixtures("warm_jit_cache")]
 
@@ -82,6 +82,8 @@ PROGRESS_TIMEOUT_S = 60.0
 
 @dataclass
 class Target:
+    """A listening port of the stack under fuzzing and what was sent to it."""
+
     name: str  # e.g. "sim port of vessel 3"
     proc: Proc  # the process behind it
     port: int

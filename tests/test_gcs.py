@@ -36,7 +36,6 @@ from sitl_helpers import (
     running,
 )
 
-from autopilot.modes import Mode
 from gcs.cli import Prompt
 from gcs.commands import (
     Arm,
@@ -52,7 +51,8 @@ from gcs.commands import (
 from gcs.fleet_view import ParamTable, VehicleView, changes, updated
 from gcs.link import GcsLink, ParamSetRequest, arm_request, mode_request
 from gcs.station import Station
-from vehicle_sim.sitl_protocol import new_codec, parse_datagram
+from vehicle_sim.wire.modes import Mode
+from vehicle_sim.wire.sitl_protocol import new_codec, parse_datagram
 
 Address = tuple[str, int]
 
@@ -583,7 +583,7 @@ def launcher(out: Path, ports: Ports) -> list[str]:
         "--gcs-port": ports.gcs,
     }
     args = [str(a) for item in options.items() for a in item]
-    return [sys.executable, "-m", "vehicle_sim.launch", "--quiet", *args]
+    return [sys.executable, "-m", "vehicle_sim.sitl.launch", "--quiet", *args]
 
 
 @pytest.mark.e2e

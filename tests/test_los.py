@@ -1,4 +1,4 @@
-"""Tests of the line-of-sight geometry (8)-(14) in autopilot.los."""
+"""Tests of the line-of-sight geometry (8)-(14) in vehicle_sim.plant.los."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import pytest
 
 from autopilot.fleet import FleetControl
 from autopilot.gains import gains_by_name
-from autopilot.los import RHO_MIN_M, formation_point, los_measurement, los_rate, wrap_angle
-from vehicle_sim.scenario import load_scenario
+from vehicle_sim.plant.los import RHO_MIN_M, formation_point, los_measurement, los_rate, wrap_angle
+from vehicle_sim.plant.scenario import load_scenario
 
 
 def random_states(rng: np.random.Generator, n: int) -> np.ndarray:

@@ -1,13 +1,13 @@
-"""Tests of the vessel model (1)-(7) and its RK4 integration (vehicle_sim.model, .dynamics)."""
+"""Tests of the vessel model (1)-(7) and its RK4 integration (plant.model, plant.dynamics)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from vehicle_sim.dynamics import Dynamics, generalised_force
-from vehicle_sim.errors import ConfigError
-from vehicle_sim.model import (
+from vehicle_sim.base.errors import ConfigError
+from vehicle_sim.plant.dynamics import Dynamics, generalised_force
+from vehicle_sim.plant.model import (
     DO_PAN,
     MIC2004,
     ActuatorLimits,

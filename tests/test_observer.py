@@ -17,13 +17,19 @@ from autopilot import cli as autopilot_cli
 from autopilot.fleet import FleetControl
 from autopilot.formation_controller import FormationController
 from autopilot.gains import DEFAULT
-from autopilot.los import delta, los_measurement
-from vehicle_sim import launch, run_cli
-from vehicle_sim.errors import ConfigError
-from vehicle_sim.inprocess import MeasurementNoise, RunRecord, run
-from vehicle_sim.model import DO_PAN, ActuatorLimits
-from vehicle_sim.run_output import fleet_metrics
-from vehicle_sim.scenario import ControllerKind, controller_kind, load_scenario, parse_scenario
+from vehicle_sim.base.errors import ConfigError
+from vehicle_sim.output.run_output import fleet_metrics
+from vehicle_sim.plant.los import delta, los_measurement
+from vehicle_sim.plant.model import DO_PAN, ActuatorLimits
+from vehicle_sim.plant.scenario import (
+    ControllerKind,
+    controller_kind,
+    load_scenario,
+    parse_scenario,
+)
+from vehicle_sim.runs import run_cli
+from vehicle_sim.runs.inprocess import MeasurementNoise, RunRecord, run
+from vehicle_sim.sitl import launch
 
 DT = 0.01
 OBSERVER = ControllerKind.NN_DSC_OBSERVER
@@ -353,7 +359,7 @@ def test_every_runner_offers_the_observer_law():
 
 
 def asv_run(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
-    code = "import sys; from vehicle_sim.run_cli import main; sys.exit(main(sys.argv[1:]))"
+    code = "import sys; from vehicle_sim.runs.run_cli import main; sys.exit(main(sys.argv[1:]))"
     return subprocess.run(
         [sys.executable, "-c", code, *args], cwd=cwd, capture_output=True, text=True, timeout=300
     )

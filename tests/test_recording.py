@@ -11,7 +11,6 @@ import os
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -22,9 +21,10 @@ import numpy as np
 import pytest
 from sitl_helpers import SitlStack, free_port_block, port_plan, running
 
-from vehicle_sim import run_cli
-from vehicle_sim.recording import FormationRecorder, RecorderConfig, viewer_command
-from vehicle_sim.scenario import Scenario, load_scenario
+from vehicle_sim.output.recording import FormationRecorder, RecorderConfig
+from vehicle_sim.output.viewer import listening, viewer_command
+from vehicle_sim.plant.scenario import Scenario, load_scenario
+from vehicle_sim.runs import run_cli
 
 RERUN = shutil.which("rerun", path=str(Path(sys.executable).parent)) or "rerun"
 ENV = {**os.environ, "RERUN_ANALYTICS": "0", "PYTHONUNBUFFERED": "1"}
@@ -164,11 +164,6 @@ def straight_run(scenario: Scenario, steps: int, dt_s: float = 0.01) -> tuple[np
     return t, states, tau
 
 
-def _listening(port: int) -> bool:
-    with socket.socket() as s:
-        return s.connect_ex(("127.0.0.1", port)) == 0
-
-
 # --------------------------------------------------------------------------- tests
 
 
@@ -224,8 +219,8 @@ _WRITER = """
 import sys, time
 from pathlib import Path
 import numpy as np
-from vehicle_sim.recording import FormationRecorder
-from vehicle_sim.scenario import load_scenario
+from vehicle_sim.output.recording import FormationRecorder
+from vehicle_sim.plant.scenario import load_scenario
 sys.path.insert(0, sys.argv[2])
 from test_recording import straight_run
 scenario = load_scenario("paper-line")
@@ -279,7 +274,7 @@ def rerun_server(*args: str) -> Iterator[int]:
     cmd = [RERUN, "--bind", "127.0.0.1", "--port", port, *args]
     with running(cmd, env=ENV, output=subprocess.DEVNULL) as server:
         deadline = time.monotonic() + 30
-        while not _listening(port):
+        while not listening(port):
             assert server.poll() is None and time.monotonic() < deadline, "no rerun server"
             time.sleep(0.1)
         yield port

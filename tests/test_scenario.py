@@ -1,4 +1,4 @@
-"""Tests of scenario files (vehicle_sim.scenario), the run outputs and the asv-run CLI."""
+"""Tests of scenario files (vehicle_sim.plant.scenario), the run outputs and the asv-run CLI."""
 
 from __future__ import annotations
 
@@ -11,15 +11,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from autopilot.leader import LinePath, SinePath
-from vehicle_sim.errors import ConfigError
-from vehicle_sim.model import DO_PAN, MIC2004
-from vehicle_sim.run_output import (
+from vehicle_sim.base.errors import ConfigError
+from vehicle_sim.output.run_output import (
     TRAJECTORY_COLUMNS,
     read_trajectories_csv,
     write_trajectories_csv,
 )
-from vehicle_sim.scenario import (
+from vehicle_sim.plant.model import DO_PAN, MIC2004
+from vehicle_sim.plant.paths import LinePath, SinePath
+from vehicle_sim.plant.scenario import (
     ControllerKind,
     load_scenario,
     parse_scenario,
@@ -174,7 +174,7 @@ def test_load_scenario_from_file(tmp_path):
 
 def asv_run(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "vehicle_sim.run_cli", *args],
+        [sys.executable, "-m", "vehicle_sim.runs.run_cli", *args],
         capture_output=True,
         text=True,
         cwd=cwd,

@@ -1,5 +1,5 @@
 """MAVLink 2 signing of the ground-station links: the key file, the checks of
-`vehicle_sim.signing` against pymavlink's own signing, and end to end (real processes
+`vehicle_sim.wire.signing` against pymavlink's own signing, and end to end (real processes
 on 127.0.0.1) pymavlink as the attacker, asv-gcs with and without the key, and an
 asv-sitl run with a generated key."""
 
@@ -22,9 +22,9 @@ from pymavlink import mavutil
 from sitl_helpers import ENV, SitlStack, bounded_run, port_plan, sitl_command
 from test_vehicle_link import FOLLOWER, LEADER, GroundStation, MavProxy, start_pair
 
-from autopilot.modes import Mode
-from vehicle_sim.errors import ConfigError
-from vehicle_sim.signing import (
+from vehicle_sim.base.errors import ConfigError
+from vehicle_sim.wire.modes import Mode
+from vehicle_sim.wire.signing import (
     BAD_SIGNATURE,
     OLD_TIMESTAMP,
     ONE_MINUTE,
@@ -35,7 +35,7 @@ from vehicle_sim.signing import (
     read_key_file,
     signing_timestamp,
 )
-from vehicle_sim.sitl_protocol import mavlink, new_codec, parse_datagram
+from vehicle_sim.wire.sitl_protocol import mavlink, new_codec, parse_datagram
 
 PASSPHRASE = "formation-key-for-tests"
 ARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM

@@ -30,9 +30,9 @@ from sitl_helpers import (
 )
 
 from autopilot.gains import gains_by_name
-from vehicle_sim import inprocess
-from vehicle_sim.run_output import read_trajectories_csv
-from vehicle_sim.scenario import load_scenario
+from vehicle_sim.output.run_output import read_trajectories_csv
+from vehicle_sim.plant.scenario import load_scenario
+from vehicle_sim.runs import inprocess
 
 pytestmark = [pytest.mark.e2e, pytest.mark.usefixtures("warm_jit_cache")]
 
@@ -281,7 +281,7 @@ def test_sim_port_already_in_use(tmp_path, program):
         cmd = [
             sys.executable,
             "-m",
-            "vehicle_sim.sim_cli",
+            "vehicle_sim.sitl.sim_cli",
             "--duration",
             "5",
             "--port-base",

@@ -22,10 +22,10 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 from sitl_helpers import HOST, SitlStack, bounded_udp, port_plan, wait_for_log
 
-from vehicle_sim.scenario import load_scenario, parse_scenario
-from vehicle_sim.sim_link import SimLink
-from vehicle_sim.simulator import ClockConfig, Simulator
-from vehicle_sim.sitl_protocol import (
+from vehicle_sim.plant.scenario import load_scenario, parse_scenario
+from vehicle_sim.sitl.sim_link import SimLink
+from vehicle_sim.sitl.simulator import ClockConfig, Simulator
+from vehicle_sim.wire.sitl_protocol import (
     SIM_COMPONENT_ID,
     SIM_SYSTEM_ID,
     StateFrame,

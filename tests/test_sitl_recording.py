@@ -26,11 +26,11 @@ from sitl_helpers import (
 from test_recording import PLANT_ENTITIES, _seconds, archetypes, rrd, static_cell, timelines
 
 from gcs.recording import TelemetryRecording
-from vehicle_sim import rerun_cli
-from vehicle_sim.recording import FormationRecorder
-from vehicle_sim.rerun_cli import MergeResult, merge_recordings
-from vehicle_sim.scenario import load_scenario
-from vehicle_sim.sitl_protocol import mavlink, new_codec
+from vehicle_sim.output import rerun_cli
+from vehicle_sim.output.recording import FormationRecorder
+from vehicle_sim.output.rerun_cli import MergeResult, merge_recordings
+from vehicle_sim.plant.scenario import load_scenario
+from vehicle_sim.wire.sitl_protocol import mavlink, new_codec
 
 SCENARIO = load_scenario("paper-line")
 FOLLOWERS = [v.id for v in SCENARIO.followers]

@@ -1,4 +1,4 @@
-"""The lockstep wait (vehicle_sim.spin_wait) on real UDP sockets, and the single-frame
+"""The lockstep wait (vehicle_sim.base.spin_wait) on real UDP sockets, and the single-frame
 decoding path of parse_datagram against pymavlink's stream parser."""
 
 from __future__ import annotations
@@ -15,9 +15,10 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from vehicle_sim.scenario import load_scenario
-from vehicle_sim.signing import LinkSigning
-from vehicle_sim.sitl_protocol import (
+from vehicle_sim.base.spin_wait import SpinPoller
+from vehicle_sim.plant.scenario import load_scenario
+from vehicle_sim.wire.signing import LinkSigning
+from vehicle_sim.wire.sitl_protocol import (
     ActuatorFrame,
     StateFrame,
     encode_actuators,
@@ -27,7 +28,6 @@ from vehicle_sim.sitl_protocol import (
     new_codec,
     parse_datagram,
 )
-from vehicle_sim.spin_wait import SpinPoller
 
 LIMITS = load_scenario("paper-line").limits
 

@@ -15,8 +15,8 @@ from pathlib import Path
 import pytest
 from sitl_helpers import SitlStack, port_plan
 
-from autopilot.modes import Mode
-from vehicle_sim.sitl_protocol import mavlink, new_codec, parse_datagram
+from vehicle_sim.wire.modes import Mode
+from vehicle_sim.wire.sitl_protocol import mavlink, new_codec, parse_datagram
 
 pytestmark = [pytest.mark.e2e, pytest.mark.usefixtures("warm_jit_cache")]
 

@@ -23,12 +23,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vehicle_sim.dynamics import STATE_DIM, Dynamics
-from vehicle_sim.interrupts import interrupts_deferred
-from vehicle_sim.model import FloatArray
-from vehicle_sim.scenario import Scenario
-from vehicle_sim.sim_link import Received, SimLink
-from vehicle_sim.sitl_protocol import StateFrame, dt_usec
+from vehicle_sim.base.arrays import FloatArray
+from vehicle_sim.base.interrupts import interrupts_deferred
+from vehicle_sim.plant.dynamics import STATE_DIM, Dynamics
+from vehicle_sim.plant.scenario import Scenario
+from vehicle_sim.sitl.sim_link import Received, SimLink
+from vehicle_sim.wire.sitl_protocol import StateFrame, dt_usec
 
 log = logging.getLogger("asv-sim")
 
@@ -37,6 +37,8 @@ ON_STEPS_EVERY_S = 1.0  # wall s between calls of Simulator.run's on_steps (see 
 
 @dataclass(frozen=True)
 class ClockConfig:
+    """How the simulator's clock runs: step, duration, lockstep or real time, timeouts."""
+
     dt_s: float = 0.01
     duration_s: float = 100.0
     lockstep: bool = True
@@ -49,6 +51,8 @@ class ClockConfig:
 
 @dataclass
 class SimResult:
+    """What a simulator run gives: the trajectories, and how the links behaved."""
+
     t_s: FloatArray
     states: FloatArray  # (K, N, 6)
     tau: FloatArray  # (K, N, 2)
@@ -66,6 +70,9 @@ class SimResult:
 
 
 class Simulator:
+    """Integrates every vessel of a scenario with RK4, exchanging state and controls
+    with the autopilots over its `SimLink` (lockstep or real time)."""
+
     def __init__(
         self, scenario: Scenario, clock: ClockConfig, link: SimLink, reset_counter: int = 0
     ) -> None:

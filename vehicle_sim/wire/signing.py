@@ -25,8 +25,8 @@ import secrets
 import time
 from pathlib import Path
 
-from vehicle_sim.errors import ConfigError
-from vehicle_sim.sitl_protocol import mavlink
+from vehicle_sim.base.errors import ConfigError
+from vehicle_sim.wire.sitl_protocol import mavlink
 
 MIN_PASSPHRASE = 8
 EPOCH_2015_S = 1420070400  # the signing timestamps' epoch, 2015-01-01T00:00:00Z

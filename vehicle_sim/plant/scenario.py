@@ -17,12 +17,14 @@ from typing import Any
 
 import numpy as np
 
-from autopilot.leader import CirclePath, LinePath, Path, SinePath, WaypointPath
-from vehicle_sim.errors import ConfigError
-from vehicle_sim.model import ActuatorLimits, Perturbations, VesselModel, model_by_name
+from vehicle_sim.base.errors import ConfigError
+from vehicle_sim.plant.model import ActuatorLimits, Perturbations, VesselModel, model_by_name
+from vehicle_sim.plant.paths import CirclePath, LinePath, Path, SinePath, WaypointPath
 
 
 class ControllerKind(enum.Enum):
+    """A follower's law: the paper's NN-DSC, the model-based baseline or the observer law."""
+
     NN_DSC = "nn-dsc"  # (19), (29), (41)
     MODEL_BASED = "model-based"  # (19), (29), (54)
     NN_DSC_OBSERVER = "nn-dsc-observer"  # (O1)-(O4) in place of (19)-(20), (29), (41)
@@ -38,6 +40,9 @@ def controller_kind(name: str) -> ControllerKind:
 
 @dataclass(frozen=True)
 class VesselSpec:
+    """One vessel of a scenario: its start pose, and a path (a leader) or a leader and a
+    slot (a follower)."""
+
     id: int  # also the vessel's MAVLink system id
     north_m: float
     east_m: float
@@ -55,6 +60,11 @@ class VesselSpec:
 
 @dataclass(frozen=True)
 class Scenario:
+    """A formation to fly: hull model, perturbations, actuator limits and the vessels.
+
+    Loaded from a TOML file (`load_scenario`; README, "Scenario files"); `index` maps a
+    vessel id to its row in `vessels` (file order), the row of every array of a run."""
+
     name: str
     description: str
     model: VesselModel

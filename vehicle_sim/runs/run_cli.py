@@ -10,20 +10,20 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from autopilot.gains import gains_by_name
-from vehicle_sim import batch, figures
-from vehicle_sim.cli_common import (
-    add_scenario_options,
+from autopilot.gains import add_gains_option, gains_by_name
+from vehicle_sim.runs import batch, figures
+from vehicle_sim.base.cli_common import (
     non_negative_float,
     output_dir,
     positive_int,
     run_main,
-    scenario_from_args,
 )
-from vehicle_sim.errors import ConfigError
-from vehicle_sim.inprocess import MeasurementNoise, RunRecord, run
-from vehicle_sim.recording import add_recording_options, log_run, recorder_from_args
-from vehicle_sim.run_output import fleet_metrics, write_metrics_json, write_trajectories_csv
+from vehicle_sim.plant.scenario_options import add_scenario_options, scenario_from_args
+from vehicle_sim.base.errors import ConfigError
+from vehicle_sim.runs.inprocess import MeasurementNoise, RunRecord, run
+from vehicle_sim.output.recording import FormationRecorder
+from vehicle_sim.output.recording_options import add_recording_options, recorder_from_args
+from vehicle_sim.output.run_output import fleet_metrics, write_metrics_json, write_trajectories_csv
 
 
 def parser() -> argparse.ArgumentParser:
@@ -32,6 +32,7 @@ def parser() -> argparse.ArgumentParser:
         description="Run a scenario in one process; write metrics, trajectories, figures.",
     )
     add_scenario_options(p)
+    add_gains_option(p)
     p.add_argument(
         "--noise-rho-m",
         type=non_negative_float,
@@ -128,6 +129,19 @@ def _main(argv: list[str] | None) -> int:
             f"tau_r [{m.tau_r_range_after_10s_nm[0]:.2f}, {m.tau_r_range_after_10s_nm[1]:.2f}] N·m"
         )
     return 0
+
+
+def log_run(recorder: FormationRecorder, record: RunRecord) -> None:
+    """Everything a finished in-process run (asv-run) knows: the plant and the followers."""
+    recorder.log_plant(record.t_s, record.states, record.tau)
+    recorder.log_followers(
+        record.t_s,
+        record.s,
+        record.s_d,
+        record.nn_output,
+        record.f_true,
+        follower_ids=record.follower_ids,
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

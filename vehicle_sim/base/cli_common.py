@@ -1,5 +1,5 @@
-"""What every console script shares: argument types and the user-error convention
-(one line on stderr, exit code 2, no traceback)."""
+"""What every console script shares: argument types, the polling option and the
+user-error convention (one line on stderr, exit code 2, no traceback)."""
 
 from __future__ import annotations
 
@@ -11,16 +11,8 @@ import threading
 from collections.abc import Callable
 from pathlib import Path
 
-from autopilot.gains import PRESETS
-from vehicle_sim.errors import ConfigError
-from vehicle_sim.scenario import (
-    ControllerKind,
-    Scenario,
-    controller_kind,
-    load_scenario,
-    shipped_scenarios,
-)
-from vehicle_sim.spin_wait import SPIN_MS
+from vehicle_sim.base.errors import ConfigError
+from vehicle_sim.base.spin_wait import SPIN_MS
 
 
 def _non_negative(text: str, allow_zero: bool) -> float:
@@ -104,7 +96,7 @@ def run_main(prog: str, main: Callable[[], int]) -> int:
 
 
 def add_spin_option(p: argparse.ArgumentParser) -> None:
-    """--spin-ms: how long lockstep waits poll before blocking (`vehicle_sim.spin_wait`)."""
+    """--spin-ms: how long lockstep waits poll before blocking (`vehicle_sim.base.spin_wait`)."""
     p.add_argument(
         "--spin-ms",
         type=non_negative_float,
@@ -118,33 +110,3 @@ def add_spin_option(p: argparse.ArgumentParser) -> None:
 def spin_seconds(args: argparse.Namespace) -> float:
     """The polling window of --spin-ms in s: none in real time (`--realtime`)."""
     return 0.0 if args.realtime else args.spin_ms / 1000.0
-
-
-def add_scenario_options(
-    p: argparse.ArgumentParser, *, duration: bool = True, laws: bool = True
-) -> None:
-    """--scenario, --dt and (optionally) --duration, --gains, --controller: the options
-    that every process of a run must agree on."""
-    p.add_argument(
-        "--scenario",
-        default="paper-line",
-        help=f"a shipped scenario ({', '.join(shipped_scenarios())}) or a path to a TOML file",
-    )
-    if duration:
-        p.add_argument("--duration", type=positive_float, default=100.0, help="simulated s (100)")
-    p.add_argument("--dt", type=positive_float, default=0.01, help="step in s (0.01)")
-    if laws:
-        p.add_argument("--gains", default="default", choices=sorted(PRESETS), help="(default)")
-        p.add_argument(
-            "--controller",
-            choices=[k.value for k in ControllerKind],
-            help="override every follower's controller",
-        )
-
-
-def scenario_from_args(args: argparse.Namespace) -> Scenario:
-    """The scenario named by --scenario, with --controller applied if given."""
-    scenario = load_scenario(args.scenario)
-    if getattr(args, "controller", None):
-        scenario = scenario.with_controller(controller_kind(args.controller))
-    return scenario

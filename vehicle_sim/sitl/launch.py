@@ -27,25 +27,24 @@ from typing import IO
 from tqdm import tqdm
 
 from autopilot.bus import ZENOH_PORT_BASE
-from autopilot.link import GCS_ADDRESS, GCS_PORT_BASE
-from vehicle_sim.cli_common import (
-    add_scenario_options,
+from autopilot.gains import add_gains_option
+from vehicle_sim.base.cli_common import (
     add_spin_option,
     output_dir,
     port_number,
     positive_float,
     run_main,
-    scenario_from_args,
 )
-from vehicle_sim.errors import ConfigError
-from vehicle_sim.faults import LinkFaults, ProcessAction, ProcessFault
-from vehicle_sim.rerun_cli import RRD_NAME, merge_recordings
-from vehicle_sim.run_output import fleet_metrics, read_trajectories_csv, write_metrics_json
-from vehicle_sim.scenario import (
+from vehicle_sim.base.errors import ConfigError
+from vehicle_sim.output.rerun_cli import RRD_NAME, merge_recordings
+from vehicle_sim.output.run_output import fleet_metrics, read_trajectories_csv, write_metrics_json
+from vehicle_sim.plant.scenario import (
     Scenario,
 )
-from vehicle_sim.signing import generate_key_file, read_key_file
-from vehicle_sim.sitl_protocol import SIM_PORT_BASE
+from vehicle_sim.plant.scenario_options import add_scenario_options, scenario_from_args
+from vehicle_sim.wire.faults import LinkFaults, ProcessAction, ProcessFault
+from vehicle_sim.wire.signing import generate_key_file, read_key_file
+from vehicle_sim.wire.sitl_protocol import GCS_ADDRESS, GCS_PORT_BASE, SIM_PORT_BASE
 
 READY_TIMEOUT_S = 30.0
 RRD_PARTS = ("sim.rrd", "gcs.rrd")  # the simulator's and the ground station's, merged
@@ -57,6 +56,7 @@ def parser() -> argparse.ArgumentParser:
         description="Run a formation as a SITL stack: simulator + an autopilot per vessel.",
     )
     add_scenario_options(p)
+    add_gains_option(p)
     p.add_argument("--out", type=Path, default=None, help="run directory (runs/sitl-<scenario>)")
     p.add_argument("--realtime", action="store_true", help="real-time clock instead of lockstep")
     p.add_argument("--speed", type=positive_float, default=1.0, help="real-time speed-up (1)")
@@ -277,12 +277,11 @@ def _wait_ready(stack: Stack, name: str, proc: subprocess.Popen[str]) -> None:
         event.clear()
 
 
-def _start_gcs(
-    args: argparse.Namespace, scenario: Scenario, out: Path, stack: Stack, signing: list[str]
-) -> subprocess.Popen[str]:
-    """The ground station, listening before any vessel exists: it records DIR/gcs.tlog and
-    arms every vessel in its boot mode once all are seen; headless unless --gcs."""
-    gcs_args = [
+def gcs_argv(args: argparse.Namespace, scenario: Scenario, out: Path) -> list[str]:
+    """asv-gcs's arguments: listening before any vessel exists, it records DIR/gcs.tlog
+    and DIR/gcs.rrd and arms every vessel in its boot mode once all are seen; headless
+    unless --gcs."""
+    return [
         "--listen",
         f"127.0.0.1:{args.gcs_port}",
         "--tlog",
@@ -290,19 +289,130 @@ def _start_gcs(
         "--start",
         "--expect",
         str(len(scenario.vessels)),
-        *signing,
+        *_signing_argv(args),
         "--rrd",
         str(out / RRD_PARTS[1]),
         "--scenario",
         args.scenario,
         "--recording-id",
         args.recording_id,
+        *([] if args.gcs else ["--headless"]),
     ]
+
+
+def sim_argv(args: argparse.Namespace, out: Path) -> list[str]:
+    """asv-sim's arguments: it starts step 0 once the ground station armed every vessel."""
+    return [
+        *_run_argv(args),
+        "--duration",
+        str(args.duration),
+        "--port-base",
+        str(args.sim_port_base),
+        "--autopilot-timeout",
+        str(args.autopilot_timeout),
+        "--out",
+        str(out),
+        "--wait-armed",
+        "--rrd",
+        str(out / RRD_PARTS[0]),
+        "--recording-id",
+        args.recording_id,
+        "--link-faults",
+        args.link_faults,
+        "--fault-seed",
+        str(args.fault_seed),
+        *(["--realtime", "--speed", str(args.speed)] if args.realtime else []),
+        "--spin-ms",
+        str(args.spin_ms),
+        *(["--spawn"] if args.spawn else []),
+    ]
+
+
+def router_argv(args: argparse.Namespace) -> list[str]:
+    """asv-router's arguments (only with --zenoh-router)."""
+    return ["--listen", args.zenoh_router]
+
+
+def autopilot_argv(args: argparse.Namespace, vessel_id: int) -> list[str]:
+    """Vessel `vessel_id`'s asv-autopilot arguments: a peer of the Zenoh mesh, or with
+    --zenoh-router a client of the router only; it boots disarmed (the GCS arms it)."""
+    if args.zenoh_router:
+        zenoh = ["--zenoh-mode", "client", "--zenoh-listen", "none"]
+        zenoh += ["--zenoh-connect", args.zenoh_router]
+    else:
+        zenoh = ["--zenoh-port-base", str(args.zenoh_port_base)]
+    return [
+        *_run_argv(args),
+        "--id",
+        str(vessel_id),
+        "--gains",
+        args.gains,
+        "--sim-port-base",
+        str(args.sim_port_base),
+        "--gcs-port-base",
+        str(args.gcs_port_base),
+        "--gcs-address",
+        f"127.0.0.1:{args.gcs_port}",
+        *zenoh,
+        "--zenoh-faults",
+        args.zenoh_faults,
+        "--fault-seed",
+        str(args.fault_seed),
+        *(["--controller", args.controller] if args.controller else []),
+        *(["--realtime"] if args.realtime else []),
+        "--spin-ms",
+        str(args.spin_ms),
+        *_signing_argv(args),
+    ]
+
+
+def _run_argv(args: argparse.Namespace) -> list[str]:
+    """What the simulator and every autopilot must agree on: the scenario and the step."""
+    return ["--scenario", args.scenario, "--dt", str(args.dt)]
+
+
+def _signing_argv(args: argparse.Namespace) -> list[str]:
+    """--signing-key FILE for the ground station and the autopilots (the key that
+    `_prepare_signing` made or checked)."""
+    path = args.generate_key or args.signing_key
+    return [] if path is None else ["--signing-key", str(path.resolve())]
+
+
+def _prepare_signing(args: argparse.Namespace) -> None:
+    """The key file of --generate-key written, or that of --signing-key checked: a bad
+    one stops the run before any process starts."""
+    if args.generate_key:
+        generate_key_file(args.generate_key)
+    if path := args.generate_key or args.signing_key:
+        read_key_file(path)
+
+
+def _start_gcs(
+    args: argparse.Namespace, scenario: Scenario, out: Path, stack: Stack
+) -> subprocess.Popen[str]:
+    """The ground station, in this terminal with --gcs, else headless once it is ready."""
+    argv = gcs_argv(args, scenario, out)
     if args.gcs:
-        return stack.start("gcs", "gcs.cli", gcs_args, terminal=True)
-    gcs = stack.start("gcs", "gcs.cli", [*gcs_args, "--headless"], pipe_stdout=True)
+        return stack.start("gcs", "gcs.cli", argv, terminal=True)
+    gcs = stack.start("gcs", "gcs.cli", argv, pipe_stdout=True)
     _wait_ready(stack, "gcs", gcs)
     return gcs
+
+
+def _start_fleet(
+    args: argparse.Namespace, scenario: Scenario, out: Path, stack: Stack
+) -> tuple[subprocess.Popen[str], dict[int, list[str]]]:
+    """The simulator (ready), the router if asked for (ready), one autopilot per vessel;
+    the simulator's process and each vessel's autopilot arguments."""
+    sim = stack.start("sim", "vehicle_sim.sitl.sim_cli", sim_argv(args, out), pipe_stdout=True)
+    _wait_ready(stack, "sim", sim)
+    if args.zenoh_router:
+        router = stack.start("router", "autopilot.router_cli", router_argv(args), pipe_stdout=True)
+        _wait_ready(stack, "router", router)
+    autopilots = {v.id: autopilot_argv(args, v.id) for v in scenario.vessels}
+    for vid, argv in autopilots.items():
+        stack.start(f"autopilot-{vid}", "autopilot.cli", argv)
+    return sim, autopilots
 
 
 def _main(argv: list[str] | None) -> int:
@@ -317,11 +427,10 @@ def _main(argv: list[str] | None) -> int:
         if f.vessel_id not in scenario.index:
             raise ConfigError(f"--{f.action.value}: no vessel {f.vessel_id} in {scenario.name}")
     out = output_dir(args.out or Path("runs") / f"sitl-{scenario.name}").resolve()
-    common = ["--scenario", args.scenario, "--dt", str(args.dt)]
-    signing = _signing_options(args)
+    _prepare_signing(args)
     stack = Stack(out)
     try:
-        return _run(args, scenario, out, common, stack, process_faults, signing)
+        return _run(args, scenario, out, stack, process_faults)
     finally:
         stack.stop()
         _merge_recordings(out)
@@ -337,98 +446,15 @@ def _merge_recordings(out: Path) -> None:
         print(f"asv-sitl: warning: {result.text}", file=sys.stderr)
 
 
-def _signing_options(args: argparse.Namespace) -> list[str]:
-    """--signing-key FILE for the ground station and the autopilots (the key file made
-    by --generate-key, or checked here: a bad one stops the run before it starts)."""
-    if args.generate_key:
-        generate_key_file(args.generate_key)
-    path = args.generate_key or args.signing_key
-    if path is None:
-        return []
-    read_key_file(path)
-    return ["--signing-key", str(path.resolve())]
-
-
 def _run(
     args: argparse.Namespace,
     scenario: Scenario,
     out: Path,
-    common: list[str],
     stack: Stack,
     process_faults: list[ProcessFault],
-    signing: list[str],
 ) -> int:
-    gcs = _start_gcs(args, scenario, out, stack, signing)
-    spin = ["--spin-ms", str(args.spin_ms)]  # the simulator's and every autopilot's
-    clock = [*(["--realtime", "--speed", str(args.speed)] if args.realtime else []), *spin]
-    sim = stack.start(
-        "sim",
-        "vehicle_sim.sim_cli",
-        [
-            *common,
-            "--duration",
-            str(args.duration),
-            "--port-base",
-            str(args.sim_port_base),
-            "--autopilot-timeout",
-            str(args.autopilot_timeout),
-            "--out",
-            str(out),
-            "--wait-armed",  # step 0 once the ground station armed every vessel
-            "--rrd",
-            str(out / RRD_PARTS[0]),
-            "--recording-id",
-            args.recording_id,
-            "--link-faults",
-            args.link_faults,
-            "--fault-seed",
-            str(args.fault_seed),
-            *clock,
-            *(["--spawn"] if args.spawn else []),
-        ],
-        pipe_stdout=True,
-    )
-    _wait_ready(stack, "sim", sim)
-    zenoh: list[str] = ["--zenoh-port-base", str(args.zenoh_port_base)]
-    if args.zenoh_router:
-        router = stack.start(
-            "router", "autopilot.router_cli", ["--listen", args.zenoh_router], pipe_stdout=True
-        )
-        _wait_ready(stack, "router", router)
-        zenoh = [
-            "--zenoh-mode",
-            "client",
-            "--zenoh-listen",
-            "none",
-            "--zenoh-connect",
-            args.zenoh_router,
-        ]
-    controller = ["--controller", args.controller] if args.controller else []
-    rt = [*(["--realtime"] if args.realtime else []), *spin]
-    zenoh_faults = ["--zenoh-faults", args.zenoh_faults, "--fault-seed", str(args.fault_seed)]
-    autopilot_args = {
-        v.id: [
-            *common,
-            "--id",
-            str(v.id),
-            "--gains",
-            args.gains,
-            "--sim-port-base",
-            str(args.sim_port_base),
-            "--gcs-port-base",
-            str(args.gcs_port_base),
-            "--gcs-address",
-            f"127.0.0.1:{args.gcs_port}",
-            *zenoh,
-            *zenoh_faults,
-            *controller,
-            *rt,
-            *signing,
-        ]
-        for v in scenario.vessels
-    }
-    for vid, a in autopilot_args.items():
-        stack.start(f"autopilot-{vid}", "autopilot.cli", a)  # disarmed: the GCS arms them
+    gcs = _start_gcs(args, scenario, out, stack)
+    sim, autopilot_args = _start_fleet(args, scenario, out, stack)
     schedule = FaultSchedule(process_faults, stack, autopilot_args)
     steps = round(args.duration / args.dt) + 1
     bar = tqdm(

@@ -16,8 +16,8 @@ import math
 import numpy as np
 from numba import njit
 
-from vehicle_sim.model import (
-    FloatArray,
+from vehicle_sim.base.arrays import FloatArray
+from vehicle_sim.plant.model import (
     ModelParams,
     Perturbations,
     VesselModel,

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from vehicle_sim.metrics import FollowerMetrics, follower_metrics
-from vehicle_sim.model import FloatArray
-from vehicle_sim.scenario import Scenario
+from vehicle_sim.base.arrays import FloatArray, IntArray
+from vehicle_sim.output.metrics import FollowerMetrics, follower_metrics
+from vehicle_sim.plant.scenario import Scenario
 
 TRAJECTORY_COLUMNS = (
     "t_s",
@@ -33,7 +33,7 @@ class TrajectoryWriter:
     """trajectories.csv written as the run goes: chunks of steps appended and flushed, so
     that a run that is killed leaves a file that is complete up to its last chunk."""
 
-    def __init__(self, path: Path, vessel_ids: FloatArray) -> None:
+    def __init__(self, path: Path, vessel_ids: IntArray) -> None:
         self.vessel_ids = np.asarray(vessel_ids)
         self._file = open(path, "w", encoding="utf-8")  # noqa: SIM115 (closed in close())
         self._file.write(",".join(TRAJECTORY_COLUMNS) + "\n")
@@ -55,7 +55,7 @@ class TrajectoryWriter:
 
 
 def write_trajectories_csv(
-    path: Path, t_s: FloatArray, vessel_ids: FloatArray, states: FloatArray, tau: FloatArray
+    path: Path, t_s: FloatArray, vessel_ids: IntArray, states: FloatArray, tau: FloatArray
 ) -> None:
     """One row per vessel per step; states (K, N, 6), tau (K, N, 2)."""
     writer = TrajectoryWriter(path, vessel_ids)
@@ -85,7 +85,7 @@ def read_trajectories_csv(path: Path) -> tuple[FloatArray, FloatArray, FloatArra
 
 
 def fleet_metrics(
-    scenario: Scenario, t_s: FloatArray, vessel_ids: FloatArray, states: FloatArray, tau: FloatArray
+    scenario: Scenario, t_s: FloatArray, vessel_ids: IntArray, states: FloatArray, tau: FloatArray
 ) -> list[FollowerMetrics]:
     rows = {int(v): k for k, v in enumerate(vessel_ids)}
     lim = scenario.limits

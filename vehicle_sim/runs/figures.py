@@ -10,7 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from vehicle_sim.inprocess import RunRecord
+from vehicle_sim.runs.inprocess import RunRecord
 
 
 def _save(fig: plt.Figure, path: Path) -> Path:

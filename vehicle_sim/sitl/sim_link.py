@@ -7,23 +7,24 @@ from that address.
 Every datagram is validated: not MAVLink, wrong system id, unexpected type,
 non-finite or out-of-range values are counted and logged once per reason.
 With `faults` set, every datagram in both directions goes through a seeded
-`vehicle_sim.faults.FaultInjector` (loss, duplication, reordering, delay).
+`vehicle_sim.wire.faults.FaultInjector` (loss, duplication, reordering, delay).
 With `spin_s` > 0 (lockstep) a wait polls the sockets for up to spin_s after the last
-state sent or datagram taken before it blocks (`vehicle_sim.spin_wait`).
+state sent or datagram taken before it blocks (`vehicle_sim.base.spin_wait`).
 """
 
 from __future__ import annotations
 
-import errno
 import logging
 import socket
 import time
 from dataclasses import dataclass
 
-from vehicle_sim.errors import ConfigError
-from vehicle_sim.faults import FaultInjector, LinkFaults
-from vehicle_sim.model import ActuatorLimits
-from vehicle_sim.sitl_protocol import (
+from vehicle_sim.base.errors import ConfigError
+from vehicle_sim.base.spin_wait import SpinPoller
+from vehicle_sim.base.udp import MAX_DATAGRAM, bind_udp
+from vehicle_sim.plant.model import ActuatorLimits
+from vehicle_sim.wire.faults import FaultInjector, LinkFaults
+from vehicle_sim.wire.sitl_protocol import (
     SIM_COMPONENT_ID,
     SIM_SYSTEM_ID,
     ActuatorFrame,
@@ -36,33 +37,21 @@ from vehicle_sim.sitl_protocol import (
     new_codec,
     parse_datagram,
 )
-from vehicle_sim.spin_wait import SpinPoller
 
 log = logging.getLogger("asv-sim.link")
-MAX_DATAGRAM = 2048
 
 
 @dataclass(frozen=True)
 class Received:
+    """A datagram the simulator accepted: from which vessel, and its actuators if any."""
+
     index: int  # the vessel's row in the scenario
     actuators: ActuatorFrame | None  # None for a HEARTBEAT or STATUSTEXT
 
 
-def bind_udp(host: str, port: int, what: str) -> socket.socket:
-    """A non-blocking UDP socket bound to (host, port), or a ConfigError saying why not."""
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        sock.bind((host, port))
-    except OSError as exc:
-        sock.close()
-        if exc.errno == errno.EADDRINUSE:
-            raise ConfigError(f"UDP port {host}:{port} for {what} is already in use") from None
-        raise ConfigError(f"cannot bind UDP {host}:{port} for {what}: {exc.strerror}") from None
-    sock.setblocking(False)
-    return sock
-
-
 class SimLink:
+    """The simulator's link module: one UDP socket per vessel, validated MAVLink in and out."""
+
     def __init__(
         self,
         host: str,

@@ -6,8 +6,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from autopilot.los import formation_point, wrap_angle
-from vehicle_sim.model import FloatArray
+from vehicle_sim.base.arrays import FloatArray
+from vehicle_sim.plant.los import formation_point, wrap_angle
 
 STEADY_FRACTION = 0.4  # "steady" is the last 40 % of the run
 TRANSIENT_S = 10.0  # effort bounds are checked after the first 10 s
@@ -15,6 +15,8 @@ TRANSIENT_S = 10.0  # effort bounds are checked after the first 10 s
 
 @dataclass(frozen=True)
 class FollowerMetrics:
+    """One follower's figures of merit over a run (metrics.json, runs.csv)."""
+
     id: int
     leader: int
     controller: str

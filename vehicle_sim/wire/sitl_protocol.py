@@ -29,12 +29,15 @@ os.environ.setdefault("MAVLINK20", "1")
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from vehicle_sim.model import ActuatorLimits, FloatArray
+from vehicle_sim.base.arrays import FloatArray
+from vehicle_sim.plant.model import ActuatorLimits
 
 SIM_SYSTEM_ID = 250
 SIM_COMPONENT_ID = mavlink.MAV_COMP_ID_SYSTEM_CONTROL
 AUTOPILOT_COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1
 SIM_PORT_BASE = 4560  # vessel at index i of the scenario: SIM_PORT_BASE + i (PX4's 4560 + instance)
+GCS_PORT_BASE = 14560  # vessel i's ground-station link: GCS_PORT_BASE + i
+GCS_ADDRESS = ("127.0.0.1", 14550)  # where ground stations listen by convention
 LOCKSTEP_FLAG = 1
 ARMED_FLAG = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 _NAN21 = [math.nan] * 21
@@ -97,6 +100,8 @@ def dt_usec(dt_s: float) -> int:
 
 @dataclass(frozen=True)
 class StateFrame:
+    """The state of one vessel at one simulator step, as ODOMETRY carries it."""
+
     time_usec: int
     state: FloatArray  # (6,) [x, y, ψ, u, v, r]
     reset_counter: int
@@ -104,6 +109,8 @@ class StateFrame:
 
 @dataclass(frozen=True)
 class ActuatorFrame:
+    """The controls of one vessel answering one step, as HIL_ACTUATOR_CONTROLS carries them."""
+
     time_usec: int
     tau: FloatArray  # (2,) [τ_u N, τ_r N·m]
     armed: bool

@@ -15,7 +15,7 @@ of every vessel's start pose, drawn per vessel: `initial_north_m`, `initial_east
 `initial_yaw_deg`. Run b's measurement noise (--noise-*) is seeded with --seed + b, so
 run 0 of a batch is the ordinary run with the same options.
 
-Each run's metrics are those of `vehicle_sim.metrics.follower_metrics`, accumulated over the
+Each run's metrics are those of `vehicle_sim.output.metrics.follower_metrics`, accumulated over the
 chunks of the integration (a batch's full trajectories would not fit in memory).
 """
 
@@ -35,14 +35,15 @@ import numpy as np
 from tqdm import tqdm
 
 from autopilot.gains import FormationGains, LeaderGains
-from autopilot.los import formation_point, wrap_angle
-from vehicle_sim.cli_common import output_dir
-from vehicle_sim.dynamics import STATE_DIM
-from vehicle_sim.errors import ConfigError
-from vehicle_sim.inprocess import ClosedLoop, MeasurementNoise, Records, RunSpec
-from vehicle_sim.metrics import STEADY_FRACTION, TRANSIENT_S
-from vehicle_sim.model import DisturbanceVariant, FloatArray
-from vehicle_sim.scenario import Scenario
+from vehicle_sim.plant.los import formation_point, wrap_angle
+from vehicle_sim.base.cli_common import output_dir
+from vehicle_sim.plant.dynamics import STATE_DIM
+from vehicle_sim.base.errors import ConfigError
+from vehicle_sim.runs.inprocess import ClosedLoop, MeasurementNoise, Records, RunSpec
+from vehicle_sim.output.metrics import STEADY_FRACTION, TRANSIENT_S
+from vehicle_sim.base.arrays import FloatArray
+from vehicle_sim.plant.model import DisturbanceVariant
+from vehicle_sim.plant.scenario import Scenario
 
 POSE_OFFSETS = ("initial_north_m", "initial_east_m", "initial_yaw_deg")  # drawn per vessel
 DISTURBANCE = ("disturbance_scale", "disturbance_phase_s")

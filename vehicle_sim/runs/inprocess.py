@@ -7,9 +7,10 @@ seeded Gaussian noise to the LOS measurement [ρ, λ] fed to the controllers (th
 SITL stack has no measurement noise).
 
 `ClosedLoop` integrates one run or several independent runs of a scenario together
-(a batch, `vehicle_sim.batch`): the vessels of every run are the rows of one state
-array, stepped by the same kernels (`fleet_kernel`, `rk4_kernel`) inside one compiled
-loop, each run with its own gains, τ_w amplitude and phase, start poses and noise.
+(a batch, `vehicle_sim.runs.batch`): the vessels of every run are the rows of one state
+array, stepped by the same kernels (`autopilot.fleet.measure`,
+`autopilot.formation_controller.formation_kernel`, `autopilot.leader.leader_kernel`,
+`vehicle_sim.plant.dynamics.rk4_kernel`) inside one compiled loop, each run with its own gains, τ_w amplitude and phase, start poses and noise.
 """
 
 from __future__ import annotations
@@ -24,16 +25,12 @@ from autopilot.fleet import FleetControl, measure
 from autopilot.formation_controller import formation_kernel
 from autopilot.gains import FormationGains, LeaderGains
 from autopilot.leader import leader_kernel
-from vehicle_sim.dynamics import STATE_DIM, Dynamics, rk4_kernel
-from vehicle_sim.errors import ConfigError
-from vehicle_sim.metrics import position_errors
-from vehicle_sim.model import (
-    DisturbanceVariant,
-    FloatArray,
-    reduce_to_surge_yaw,
-    surge_yaw_inertia,
-)
-from vehicle_sim.scenario import Scenario
+from vehicle_sim.plant.dynamics import STATE_DIM, Dynamics, rk4_kernel
+from vehicle_sim.base.errors import ConfigError
+from vehicle_sim.output.metrics import position_errors
+from vehicle_sim.base.arrays import FloatArray, IntArray
+from vehicle_sim.plant.model import DisturbanceVariant, reduce_to_surge_yaw, surge_yaw_inertia
+from vehicle_sim.plant.scenario import Scenario
 
 
 @dataclass(frozen=True)
@@ -61,11 +58,11 @@ class RunRecord:
     scenario: Scenario
     dt_s: float
     t_s: FloatArray  # (K,)
-    vessel_ids: FloatArray  # (N,)
+    vessel_ids: IntArray  # (N,)
     states: FloatArray  # (K, N, 6) [x, y, ψ, u, v, r] at t_k
     tau: FloatArray  # (K, N, 2) applied on [t_k, t_k+1)
-    follower_ids: FloatArray  # (F,)
-    leader_rows: FloatArray  # (F,) row in `vessel_ids` of each follower's leader
+    follower_ids: IntArray  # (F,)
+    leader_rows: IntArray  # (F,) row in `vessel_ids` of each follower's leader
     s: FloatArray  # (K, F, 2) measured [ρ, λ]
     s_d: FloatArray  # (K, F, 2) filtered command [ρ_d, λ_d]
     s_c: FloatArray  # (F, 2) command [ρ_c, λ_c]
@@ -125,7 +122,7 @@ class Records:
 
 
 @njit(cache=True)
-def _gather(x: FloatArray, rows: FloatArray, first: int, last: int) -> FloatArray:
+def _gather(x: FloatArray, rows: IntArray, first: int, last: int) -> FloatArray:
     """Columns first..last − 1 of rows `rows` of x."""
     out = np.empty((rows.shape[0], last - first))
     for j in range(rows.shape[0]):

@@ -16,9 +16,8 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from vehicle_sim.errors import ConfigError
-
-FloatArray = np.ndarray
+from vehicle_sim.base.arrays import FloatArray
+from vehicle_sim.base.errors import ConfigError
 
 
 @dataclass(frozen=True)
@@ -135,6 +134,8 @@ class DisturbanceVariant:
 
 @dataclass(frozen=True)
 class ActuatorLimits:
+    """The actuators' saturation: τ_u in [min, max] N, |τ_r| ≤ max N·m."""
+
     surge_force_min_n: float = 0.0
     surge_force_max_n: float = 15.0
     yaw_moment_max_nm: float = 4.0
@@ -148,7 +149,7 @@ class ActuatorLimits:
 
 
 # The force terms are scalar functions compiled by numba, called per vessel from the
-# compiled integrator (vehicle_sim.dynamics) and controller (autopilot.formation_controller),
+# compiled integrator (vehicle_sim.plant.dynamics) and controller (autopilot.formation_controller),
 # and (damping, τ_w) through the array functions below from plain Python: one
 # implementation of each term.
 

@@ -10,7 +10,7 @@ import math
 import numpy as np
 from numba import njit
 
-FloatArray = np.ndarray
+from vehicle_sim.base.arrays import FloatArray
 
 
 def wrap_angle(angle_rad: FloatArray | float) -> FloatArray:

@@ -2,7 +2,7 @@
 killed or paused processes.
 
 Pure logic, no I/O: a `FaultInjector` takes what a link would send (or just received)
-and says what to deliver now and what later; the links (`vehicle_sim.sim_link` for
+and says what to deliver now and what later; the links (`vehicle_sim.sitl.sim_link` for
 the simulator's MAVLink links, `autopilot.bus` for the Zenoh measurements) apply it.
 The same seed gives the same faults. `ProcessFault` is what the launcher does to an
 autopilot process at a given simulated time.
@@ -18,13 +18,15 @@ from typing import Generic, TypeVar
 
 import numpy as np
 
-from vehicle_sim.errors import ConfigError
+from vehicle_sim.base.errors import ConfigError
 
 T = TypeVar("T")
 
 
 @dataclass(frozen=True)
 class LinkFaults:
+    """Faults injected on a link: loss, duplication, reordering, delay (seeded)."""
+
     loss: float = 0.0  # probability that a datagram is dropped
     duplicate: float = 0.0  # probability that it is delivered twice
     reorder: float = 0.0  # probability that it is held back and delivered after the next one
@@ -109,6 +111,8 @@ class FaultInjector(Generic[T]):
 
 
 class ProcessAction(enum.Enum):
+    """What `--kill` and `--pause` do to an autopilot process."""
+
     KILL = "kill"  # SIGKILL; restarted after `for_s` if given
     PAUSE = "pause"  # SIGSTOP; SIGCONT after `for_s`
 

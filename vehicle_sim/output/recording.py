@@ -44,36 +44,28 @@ not mirrored.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import logging
-import socket
 import subprocess
 import time
-import uuid
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from autopilot.los import formation_point, los_measurement
-from vehicle_sim.closable import Closable
-from vehicle_sim.errors import ConfigError
-from vehicle_sim.model import FloatArray
-from vehicle_sim.rerun_cli import RRD_NAME, rerun_executable
-from vehicle_sim.scenario import Scenario
-
-if TYPE_CHECKING:
-    from vehicle_sim.inprocess import RunRecord
+from vehicle_sim.base.arrays import FloatArray, IntArray
+from vehicle_sim.base.closable import Closable
+from vehicle_sim.base.errors import ConfigError
+from vehicle_sim.output.viewer import VIEWER_HOST, ensure_viewer
+from vehicle_sim.plant.los import formation_point, los_measurement
+from vehicle_sim.plant.scenario import Scenario
 
 log = logging.getLogger("asv-recording")
 
 TIMELINE = "sim_time"
-VIEWER_HOST = "127.0.0.1"
 
 Rgb = tuple[int, int, int]
 
@@ -168,23 +160,6 @@ def _mix(color: Rgb, other: Rgb, fraction: float) -> Rgb:
     return (r, g, b)
 
 
-def _listening(port: int) -> bool:
-    try:
-        with socket.create_connection((VIEWER_HOST, port), timeout=0.2):
-            return True
-    except OSError:
-        return False
-
-
-def viewer_command(port: int) -> list[str]:
-    """The command that starts a Rerun viewer serving gRPC on 127.0.0.1:port only
-    (`rerun` binds 0.0.0.0 by default, and so does `rr.spawn`)."""
-    exe = rerun_executable()
-    if exe is None:
-        raise ConfigError("--spawn: no `rerun` executable found (it comes with rerun-sdk)")
-    return [exe, "--bind", VIEWER_HOST, "--port", str(port), "--expect-data-soon"]
-
-
 class FormationRecorder(Closable):
     """Writes one run's recording to `path` (None: no file) and, with `spawn`, streams
     it to a Rerun viewer on 127.0.0.1 (the one listening on `config.viewer_port`, or a
@@ -232,7 +207,9 @@ class FormationRecorder(Closable):
             self._file.save(path, default_blueprint=blueprint)
         if spawn:
             try:
-                self._viewer_proc = self._ensure_viewer()
+                self._viewer_proc = ensure_viewer(
+                    self.config.viewer_port, self.config.viewer_timeout_s
+                )
             except ConfigError as exc:  # no display, no executable: the file still gets it all
                 log.warning("%s; recording %s", exc, "to the file only" if path else "nothing")
             else:
@@ -247,31 +224,6 @@ class FormationRecorder(Closable):
 
     def _stream(self, recording_id: str) -> rr.RecordingStream:
         return rr.RecordingStream(self.config.application_id, recording_id=recording_id)
-
-    def _ensure_viewer(self) -> subprocess.Popen[bytes] | None:
-        """The viewer listening on 127.0.0.1:viewer_port: None if one already was, else
-        the one started here (detached)."""
-        port = self.config.viewer_port
-        if _listening(port):
-            return None
-        proc = subprocess.Popen(
-            viewer_command(port),
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-            start_new_session=True,  # detached: the viewer stays open after the run
-        )
-        deadline = time.monotonic() + self.config.viewer_timeout_s
-        while not _listening(port):
-            if proc.poll() is not None:
-                raise ConfigError(f"--spawn: the Rerun viewer exited with code {proc.returncode}")
-            if time.monotonic() > deadline:
-                raise ConfigError(
-                    f"--spawn: no Rerun viewer listening on {VIEWER_HOST}:{port} after "
-                    f"{self.config.viewer_timeout_s:g} s"
-                )
-            time.sleep(0.05)
-        return proc
 
     def blueprint(self) -> rrb.Blueprint:
         """The map (trails up to the time cursor) beside tabs of time series, on `sim_time`."""
@@ -368,7 +320,7 @@ class FormationRecorder(Closable):
         self._send(path, t_s, rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64)))
 
     def _follower_style(
-        self, rows: FloatArray, symbol: str, kind: str
+        self, rows: IntArray, symbol: str, kind: str
     ) -> tuple[list[str], list[Rgb]]:
         """Legend names and colours of a kind of follower series: shades of each one's colour."""
         suffix, other, fraction = _KINDS[kind]
@@ -602,49 +554,3 @@ class FormationRecorder(Closable):
                 self._viewer.disconnect()
         if self._viewer_proc is not None:
             self._viewer_proc.poll()  # reaped if it has exited; a live viewer stays open
-
-
-def add_recording_options(p: argparse.ArgumentParser) -> None:
-    """--spawn, --no-rrd, --rrd, --recording-id: the recording options of asv-run and asv-sim."""
-    p.add_argument(
-        "--spawn",
-        action="store_true",
-        help="open a Rerun viewer (gRPC on 127.0.0.1 only) and stream the run to it",
-    )
-    p.add_argument("--no-rrd", action="store_true", help=f"do not write {RRD_NAME}")
-    p.add_argument(
-        "--rrd", type=Path, default=None, metavar="PATH", help=f"the file (DIR/{RRD_NAME})"
-    )
-    p.add_argument(
-        "--recording-id",
-        default=None,
-        help="Rerun recording id (a new UUID); processes recording one run share it",
-    )
-
-
-def recorder_from_args(
-    args: argparse.Namespace, scenario: Scenario, out: Path
-) -> FormationRecorder | None:
-    """The recorder that the options of `add_recording_options` ask for, writing
-    --rrd (default out/formation.rrd); None with --no-rrd and no --spawn."""
-    if args.no_rrd and not args.spawn:
-        return None
-    return FormationRecorder(
-        None if args.no_rrd else args.rrd or out / RRD_NAME,
-        scenario,
-        args.recording_id or str(uuid.uuid4()),
-        spawn=args.spawn,
-    )
-
-
-def log_run(recorder: FormationRecorder, record: RunRecord) -> None:
-    """Everything a finished in-process run (asv-run) knows: the plant and the followers."""
-    recorder.log_plant(record.t_s, record.states, record.tau)
-    recorder.log_followers(
-        record.t_s,
-        record.s,
-        record.s_d,
-        record.nn_output,
-        record.f_true,
-        follower_ids=record.follower_ids,
-    )

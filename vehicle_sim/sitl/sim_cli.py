@@ -13,27 +13,26 @@ from pathlib import Path
 
 import numpy as np
 
-from vehicle_sim.cli_common import (
-    add_scenario_options,
+from vehicle_sim.base.cli_common import (
     add_spin_option,
     output_dir,
     port_number,
     positive_float,
     run_main,
-    scenario_from_args,
     spin_seconds,
 )
-from vehicle_sim.faults import LinkFaults
-from vehicle_sim.recording import add_recording_options, recorder_from_args
-from vehicle_sim.run_output import TrajectoryWriter
-from vehicle_sim.sim_link import SimLink
-from vehicle_sim.simulator import ClockConfig, Simulator
-from vehicle_sim.sitl_protocol import SIM_PORT_BASE
+from vehicle_sim.output.recording_options import add_recording_options, recorder_from_args
+from vehicle_sim.output.run_output import TrajectoryWriter
+from vehicle_sim.plant.scenario_options import add_scenario_options, scenario_from_args
+from vehicle_sim.sitl.sim_link import SimLink
+from vehicle_sim.sitl.simulator import ClockConfig, Simulator
+from vehicle_sim.wire.faults import LinkFaults
+from vehicle_sim.wire.sitl_protocol import SIM_PORT_BASE
 
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="asv-sim", description="SITL simulator for a formation.")
-    add_scenario_options(p, laws=False)
+    add_scenario_options(p, controller=False)
     p.add_argument("--host", default="127.0.0.1", help="address to bind (127.0.0.1)")
     p.add_argument(
         "--port-base",

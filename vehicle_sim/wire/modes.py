@@ -18,6 +18,8 @@ import enum
 
 
 class Mode(enum.IntEnum):
+    """The vessels' modes as HEARTBEAT.custom_mode carries them (Rover's numbers)."""
+
     HOLD = 4
     FORMATION = 6
     LEADER_PATH = 10

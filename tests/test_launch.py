@@ -1,0 +1,104 @@
+"""asv-sitl's children get arguments their own parsers take and that carry the launcher's
+options (vehicle_sim.sitl.launch's argv builders against each child's parser)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from autopilot import cli as autopilot_cli
+from autopilot import router_cli
+from gcs import cli as gcs_cli
+from vehicle_sim.plant.scenario import load_scenario
+from vehicle_sim.sitl import launch, sim_cli
+
+OUT = Path("/tmp/asv-sitl-argv")
+
+LAUNCHES = {
+    "defaults": [],
+    "everything": [
+        "--scenario",
+        "paper-compare",
+        "--dt",
+        "0.02",
+        "--duration",
+        "30",
+        "--gains",
+        "paper",
+        "--controller",
+        "nn-dsc-observer",
+        "--realtime",
+        "--speed",
+        "2.5",
+        "--sim-port-base",
+        "24560",
+        "--zenoh-port-base",
+        "27447",
+        "--gcs-port",
+        "24550",
+        "--gcs-port-base",
+        "24560",
+        "--autopilot-timeout",
+        "3",
+        "--spin-ms",
+        "0",
+        "--signing-key",
+        "/tmp/key.txt",
+        "--link-faults",
+        "loss=0.1",
+        "--zenoh-faults",
+        "loss=0.02",
+        "--fault-seed",
+        "7",
+        "--spawn",
+        "--recording-id",
+        "rec-1",
+    ],
+    "router": ["--zenoh-router", "tcp/127.0.0.1:27446", "--gcs"],
+}
+
+
+@pytest.mark.parametrize("name", sorted(LAUNCHES))
+def test_every_child_parses_what_the_launcher_builds(name: str) -> None:
+    args = launch.parser().parse_args(LAUNCHES[name])
+    scenario = load_scenario(args.scenario)
+
+    sim = sim_cli.parser().parse_args(launch.sim_argv(args, OUT))
+    assert (sim.scenario, sim.dt, sim.duration) == (args.scenario, args.dt, args.duration)
+    assert (sim.port_base, sim.autopilot_timeout) == (args.sim_port_base, args.autopilot_timeout)
+    assert (sim.realtime, sim.spin_ms, sim.spawn) == (args.realtime, args.spin_ms, args.spawn)
+    assert sim.speed == (args.speed if args.realtime else 1.0)
+    assert (sim.link_faults, sim.fault_seed) == (args.link_faults, args.fault_seed)
+    assert sim.wait_armed and sim.out == OUT and sim.recording_id == args.recording_id
+    assert sim.rrd == OUT / "sim.rrd"
+
+    for vessel in scenario.vessels:
+        ap = autopilot_cli.parser().parse_args(launch.autopilot_argv(args, vessel.id))
+        assert ap.id == vessel.id
+        assert (ap.scenario, ap.dt, ap.gains) == (args.scenario, args.dt, args.gains)
+        assert ap.controller == args.controller
+        assert (ap.sim_port_base, ap.gcs_port_base) == (args.sim_port_base, args.gcs_port_base)
+        assert ap.gcs_address == f"127.0.0.1:{args.gcs_port}"
+        assert (ap.realtime, ap.spin_ms) == (args.realtime, args.spin_ms)
+        assert (ap.zenoh_faults, ap.fault_seed) == (args.zenoh_faults, args.fault_seed)
+        if args.zenoh_router:
+            assert ap.zenoh_mode == "client"
+            assert (ap.zenoh_listen, ap.zenoh_connect) == (["none"], [args.zenoh_router])
+        else:
+            assert (ap.zenoh_mode, ap.zenoh_port_base) == ("peer", args.zenoh_port_base)
+        key = args.signing_key.resolve() if args.signing_key else None
+        assert ap.signing_key == key
+        assert not ap.armed_at_start  # the ground station arms the fleet
+
+    gcs = gcs_cli.parser().parse_args(launch.gcs_argv(args, scenario, OUT))
+    assert gcs.listen == ("127.0.0.1", args.gcs_port)
+    assert gcs.headless != args.gcs
+    assert gcs.start and gcs.expect == len(scenario.vessels)
+    assert (gcs.tlog, gcs.rrd) == (OUT / "gcs.tlog", OUT / "gcs.rrd")
+    assert (gcs.scenario, gcs.recording_id) == (args.scenario, args.recording_id)
+    assert gcs.signing_key == (args.signing_key.resolve() if args.signing_key else None)
+
+    if args.zenoh_router:
+        router = router_cli.parser().parse_args(launch.router_argv(args))
+        assert router.listen == [args.zenoh_router]

@@ -1,0 +1,10 @@
+"""The array types of the project's signatures (numpy arrays; shapes in the docstrings)."""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+BoolArray = npt.NDArray[np.bool_]
