@@ -35,15 +35,15 @@ import numpy as np
 from tqdm import tqdm
 
 from autopilot.gains import FormationGains, LeaderGains
-from vehicle_sim.plant.los import formation_point, wrap_angle
-from vehicle_sim.base.cli_common import output_dir
-from vehicle_sim.plant.dynamics import STATE_DIM
-from vehicle_sim.base.errors import ConfigError
-from vehicle_sim.runs.inprocess import ClosedLoop, MeasurementNoise, Records, RunSpec
-from vehicle_sim.output.metrics import STEADY_FRACTION, TRANSIENT_S
 from vehicle_sim.base.arrays import FloatArray
+from vehicle_sim.base.cli_common import output_dir
+from vehicle_sim.base.errors import ConfigError
+from vehicle_sim.output.metrics import STEADY_FRACTION, TRANSIENT_S
+from vehicle_sim.plant.dynamics import STATE_DIM
+from vehicle_sim.plant.los import formation_point, wrap_angle
 from vehicle_sim.plant.model import DisturbanceVariant
 from vehicle_sim.plant.scenario import Scenario
+from vehicle_sim.runs.inprocess import ClosedLoop, MeasurementNoise, Records, RunSpec
 
 POSE_OFFSETS = ("initial_north_m", "initial_east_m", "initial_yaw_deg")  # drawn per vessel
 DISTURBANCE = ("disturbance_scale", "disturbance_phase_s")
@@ -213,6 +213,8 @@ class BatchMetrics:
 
 @dataclass(frozen=True)
 class BatchResult:
+    """A finished batch: its variants and every run's metrics, per follower."""
+
     variants: tuple[Variant, ...]
     follower_ids: tuple[int, ...]  # the followers of one run, the columns of the metrics
     controllers: tuple[str, ...]

@@ -10,7 +10,8 @@ SITL stack has no measurement noise).
 (a batch, `vehicle_sim.runs.batch`): the vessels of every run are the rows of one state
 array, stepped by the same kernels (`autopilot.fleet.measure`,
 `autopilot.formation_controller.formation_kernel`, `autopilot.leader.leader_kernel`,
-`vehicle_sim.plant.dynamics.rk4_kernel`) inside one compiled loop, each run with its own gains, τ_w amplitude and phase, start poses and noise.
+`vehicle_sim.plant.dynamics.rk4_kernel`) inside one compiled loop, each run with its own
+gains, τ_w amplitude and phase, start poses and noise.
 """
 
 from __future__ import annotations
@@ -25,10 +26,10 @@ from autopilot.fleet import FleetControl, measure
 from autopilot.formation_controller import formation_kernel
 from autopilot.gains import FormationGains, LeaderGains
 from autopilot.leader import leader_kernel
-from vehicle_sim.plant.dynamics import STATE_DIM, Dynamics, rk4_kernel
+from vehicle_sim.base.arrays import FloatArray, IntArray
 from vehicle_sim.base.errors import ConfigError
 from vehicle_sim.output.metrics import position_errors
-from vehicle_sim.base.arrays import FloatArray, IntArray
+from vehicle_sim.plant.dynamics import STATE_DIM, Dynamics, rk4_kernel
 from vehicle_sim.plant.model import DisturbanceVariant, reduce_to_surge_yaw, surge_yaw_inertia
 from vehicle_sim.plant.scenario import Scenario
 

@@ -11,19 +11,19 @@ from pathlib import Path
 from tqdm import tqdm
 
 from autopilot.gains import add_gains_option, gains_by_name
-from vehicle_sim.runs import batch, figures
 from vehicle_sim.base.cli_common import (
     non_negative_float,
     output_dir,
     positive_int,
     run_main,
 )
-from vehicle_sim.plant.scenario_options import add_scenario_options, scenario_from_args
 from vehicle_sim.base.errors import ConfigError
-from vehicle_sim.runs.inprocess import MeasurementNoise, RunRecord, run
 from vehicle_sim.output.recording import FormationRecorder
 from vehicle_sim.output.recording_options import add_recording_options, recorder_from_args
 from vehicle_sim.output.run_output import fleet_metrics, write_metrics_json, write_trajectories_csv
+from vehicle_sim.plant.scenario_options import add_scenario_options, scenario_from_args
+from vehicle_sim.runs import batch, figures
+from vehicle_sim.runs.inprocess import MeasurementNoise, RunRecord, run
 
 
 def parser() -> argparse.ArgumentParser:
