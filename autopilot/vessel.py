@@ -192,9 +192,10 @@ class VesselAutopilot:
             self.heartbeat_due()
 
     def _reset(self, why: str) -> None:
+        """The controller's states back to those of a first step (the leader's positions
+        stay: a controller starting again after HOLD still has its leader)."""
         log.warning("vessel %d: controller reset (%s)", self.spec.id, why)
         self.fleet.reset()
-        self.bus.forget_leader_history()
         self.resets += 1
 
     def heartbeat_due(self) -> None:
@@ -350,6 +351,7 @@ class VesselAutopilot:
                 return None
         if last is not None and (t <= last or frame.reset_counter != self.reset_counter):
             self._reset("simulator time went backwards or the simulator restarted")
+            self.bus.forget_leader_history()  # time stamps of the old simulated time
         dt = self.config.dt_s
         if self.last_time_usec is not None and 0 < t - self.last_time_usec <= 10 * self._dt_us:
             dt = (t - self.last_time_usec) / 1e6  # frames lost in real-time mode: a longer step
