@@ -25,9 +25,10 @@ from vehicle_sim.base.cli_common import (
     udp_address,
 )
 from vehicle_sim.base.errors import ConfigError
+from vehicle_sim.base.udp import LOOPBACK, check_local_address
 from vehicle_sim.plant.scenario_options import add_scenario_options, scenario_from_args
 from vehicle_sim.wire.faults import LinkFaults
-from vehicle_sim.wire.signing import read_key_file
+from vehicle_sim.wire.signing import read_key_file, require_signing
 from vehicle_sim.wire.sitl_protocol import (
     AUTOPILOT_COMPONENT_ID,
     GCS_ADDRESS,
@@ -42,7 +43,14 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--id", type=int, required=True, help="vessel id (= MAVLink system id)")
     add_scenario_options(p, duration=False)
     add_gains_option(p)
-    p.add_argument("--host", default="127.0.0.1", help="simulator address (127.0.0.1)")
+    p.add_argument("--host", default=LOOPBACK, help=f"the simulator's address ({LOOPBACK})")
+    p.add_argument(
+        "--bind",
+        default=LOOPBACK,
+        metavar="ADDR",
+        help="this vessel's own address: its simulator and ground-station sockets and its "
+        f"default Zenoh listener are bound there ({LOOPBACK})",
+    )
     p.add_argument("--sim-port-base", type=port_number, default=SIM_PORT_BASE)
     p.add_argument("--realtime", action="store_true", help="simulator in real-time mode")
     add_spin_option(p)
@@ -54,7 +62,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--zenoh-listen",
         action="append",
-        help="Zenoh endpoint to listen on (default tcp/127.0.0.1:zenoh-port-base+index; "
+        help="Zenoh endpoint to listen on (default tcp/BIND:zenoh-port-base+index; "
         "'none' for no listener)",
     )
     p.add_argument(
@@ -66,7 +74,7 @@ def parser() -> argparse.ArgumentParser:
         "--gcs-port-base",
         type=port_number,
         default=GCS_PORT_BASE,
-        help=f"ground-station link of vessel i on 127.0.0.1:gcs-port-base + i ({GCS_PORT_BASE})",
+        help=f"ground-station link of vessel i on BIND:gcs-port-base + i ({GCS_PORT_BASE})",
     )
     p.add_argument(
         "--gcs-address",
@@ -79,6 +87,11 @@ def parser() -> argparse.ArgumentParser:
         metavar="FILE",
         help="MAVLink 2 signing on the ground-station link with the key of FILE (a passphrase): "
         "everything sent is signed, only correctly signed messages are taken",
+    )
+    p.add_argument(
+        "--insecure-ground",
+        action="store_true",
+        help="allow an unsigned ground-station link bound beyond loopback (--bind): warns",
     )
     p.add_argument(
         "--armed-at-start",
@@ -123,16 +136,25 @@ def _main(argv: list[str] | None) -> int:
     index = scenario.index[args.id]
     spec = scenario.vessel(args.id)
 
-    def endpoint(i: int) -> str:
-        return f"tcp/127.0.0.1:{args.zenoh_port_base + i}"
+    check_local_address(args.bind, "--bind")
+    require_signing(
+        args.bind,
+        args.signing_key is not None,
+        args.insecure_ground,
+        f"vessel {args.id}'s ground-station link",
+        "--insecure-ground",
+    )
 
-    listen = args.zenoh_listen or [endpoint(index)]
+    def endpoint(i: int, host: str) -> str:
+        return f"tcp/{host}:{args.zenoh_port_base + i}"
+
+    listen = args.zenoh_listen or [endpoint(index, args.bind)]
     listen = [e for e in listen if e != "none"]
     # A follower connects to its leader's listener only (a tree, not a full mesh: with
     # every vessel connecting to every other at once, Zenoh 1.10 was seen to hang in
     # declare_publisher at 10 vessels). A leader connects to nobody and waits.
     connect = args.zenoh_connect or (
-        [endpoint(scenario.index[spec.leader])] if spec.leader is not None else []
+        [endpoint(scenario.index[spec.leader], LOOPBACK)] if spec.leader is not None else []
     )
     gcs_address = None if args.gcs_address == "none" else _address(args.gcs_address)
     signing_key = read_key_file(args.signing_key) if args.signing_key else None
@@ -141,7 +163,7 @@ def _main(argv: list[str] | None) -> int:
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     ground = GroundLink(
-        "127.0.0.1",
+        args.bind,
         args.gcs_port_base + index,
         gcs_address,
         new_codec(args.id, AUTOPILOT_COMPONENT_ID),
@@ -155,7 +177,13 @@ def _main(argv: list[str] | None) -> int:
         BusConfig(args.zenoh_mode, tuple(listen), tuple(connect), faults=faults, spin_s=spin_s),
     )
     link = SimulatorLink(
-        args.host, args.sim_port_base + index, args.id, scenario.limits, not args.realtime, spin_s
+        args.host,
+        args.sim_port_base + index,
+        args.id,
+        scenario.limits,
+        not args.realtime,
+        spin_s,
+        bind=args.bind,
     )
     config = AutopilotConfig(
         dt_s=args.dt,

@@ -20,11 +20,10 @@ counted by reason, logged once, never answered, and its sender is not a peer.
 from __future__ import annotations
 
 import logging
-import socket
 import time
 
 from vehicle_sim.base.spin_wait import SpinPoller
-from vehicle_sim.base.udp import MAX_DATAGRAM, bind_udp
+from vehicle_sim.base.udp import LOOPBACK, MAX_DATAGRAM, bind_udp
 from vehicle_sim.plant.model import ActuatorLimits
 from vehicle_sim.wire.signing import LinkSigning
 from vehicle_sim.wire.sitl_protocol import (
@@ -58,6 +57,7 @@ class SimulatorLink:
         limits: ActuatorLimits,
         lockstep: bool,
         spin_s: float = 0.0,
+        bind: str = LOOPBACK,
     ) -> None:
         self.sim_address = (host, sim_port)
         self.limits = limits
@@ -65,9 +65,7 @@ class SimulatorLink:
         self.codec = new_codec(vessel_id, AUTOPILOT_COMPONENT_ID)
         self._parser = new_codec(vessel_id, AUTOPILOT_COMPONENT_ID)
         self.stats = LinkStats()
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind((host, 0))
-        self.sock.setblocking(False)
+        self.sock = bind_udp(bind, 0, "the simulator link")
         self._poller = SpinPoller([self.sock], spin_s)  # see vehicle_sim.base.spin_wait
 
     def close(self) -> None:

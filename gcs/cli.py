@@ -42,9 +42,10 @@ from vehicle_sim.base.cli_common import (
     udp_address,
 )
 from vehicle_sim.base.errors import ConfigError
+from vehicle_sim.base.udp import check_local_address
 from vehicle_sim.plant.scenario import load_scenario
 from vehicle_sim.wire.modes import Mode
-from vehicle_sim.wire.signing import read_key_file
+from vehicle_sim.wire.signing import read_key_file, require_signing
 
 if TYPE_CHECKING:
     from gcs.recording import TelemetryRecording
@@ -108,6 +109,11 @@ def parser() -> argparse.ArgumentParser:
         "everything sent is signed, only correctly signed messages are taken",
     )
     p.add_argument(
+        "--insecure",
+        action="store_true",
+        help="allow listening unsigned beyond loopback (--listen on another address): warns",
+    )
+    p.add_argument(
         "--rrd",
         type=Path,
         metavar="PATH",
@@ -148,8 +154,11 @@ def _main(argv: list[str] | None) -> int:
     args = parser().parse_args(argv)
     script = _script(args)
     signing_key = read_key_file(args.signing_key) if args.signing_key else None
-    output_dir(args.tlog.parent)
     host, port = args.listen
+    check_local_address(host, "--listen")
+    signed = signing_key is not None
+    require_signing(host, signed, args.insecure, "the ground station", "--insecure")
+    output_dir(args.tlog.parent)
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     recording = _recording(args)
     with (

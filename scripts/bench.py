@@ -472,15 +472,21 @@ def _peak_rss_kb(pid: int) -> int | None:
 
 
 def bench_sitl(
-    vessels: int, duration_s: float, port_base: int, spin_ms: float | None = None
+    vessels: int,
+    duration_s: float,
+    port_base: int,
+    spin_ms: float | None = None,
+    cpus: str | None = None,
 ) -> dict[str, float]:
-    """The launcher's lockstep run (with --spin-ms if given); peak RSS: the sum of every
-    process's VmHWM, sampled every 0.2 s (a process's last sample before it exits)."""
+    """The launcher's lockstep run (with --spin-ms if given; with `cpus`, every process
+    pinned to those CPUs by taskset); peak RSS: the sum of every process's VmHWM, sampled
+    every 0.2 s (a process's last sample before it exits)."""
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / f"vee-{vessels}.toml"
         path.write_text(vee_formation_toml(vessels), encoding="utf-8")
         out = Path(tmp) / "run"
         cmd = [
+            *([] if cpus is None else ["taskset", "-c", cpus]),
             sys.executable,
             "-m",
             "vehicle_sim.sitl.launch",
@@ -495,6 +501,10 @@ def bench_sitl(
             str(port_base),
             "--zenoh-port-base",
             str(port_base + 100),
+            "--gcs-port-base",
+            str(port_base + 150),
+            "--gcs-port",
+            str(port_base + 190),
             *([] if spin_ms is None else ["--spin-ms", str(spin_ms)]),
         ]
         peak: dict[int, int] = {}
@@ -519,9 +529,19 @@ def main() -> int:
     p.add_argument("--quick", action="store_true", help="reduced set, under a minute")
     p.add_argument("--out", type=Path, default=Path("bench.json"))
     p.add_argument("--child", choices=sorted(CHILDREN), help=argparse.SUPPRESS)
+    p.add_argument(
+        "--hosts",
+        action="store_true",
+        help="only the several-hosts set: namespaces against one host, CPUs (bench_hosts.py)",
+    )
     args = p.parse_args()
     if args.child:
         return child_main(args.child, args.quick)
+    if args.hosts:
+        import bench_hosts
+
+        sys.argv = [sys.argv[0], *(["--quick"] if args.quick else [])]
+        return bench_hosts.main()
     with open("/proc/loadavg", encoding="utf-8") as fh:
         load_before = float(fh.read().split()[0])
     results: dict[str, object] = {"quick": args.quick, "load_average_1min_before": load_before}

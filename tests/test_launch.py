@@ -12,6 +12,7 @@ from autopilot import router_cli
 from gcs import cli as gcs_cli
 from vehicle_sim.plant.scenario import load_scenario
 from vehicle_sim.sitl import launch, sim_cli
+from vehicle_sim.sitl.hosts import Placement
 
 OUT = Path("/tmp/asv-sitl-argv")
 
@@ -63,8 +64,10 @@ LAUNCHES = {
 def test_every_child_parses_what_the_launcher_builds(name: str) -> None:
     args = launch.parser().parse_args(LAUNCHES[name])
     scenario = load_scenario(args.scenario)
+    placement = Placement(router_endpoint=args.zenoh_router)
 
-    sim = sim_cli.parser().parse_args(launch.sim_argv(args, OUT))
+    sim = sim_cli.parser().parse_args(launch.sim_argv(args, OUT, placement))
+    assert sim.host == "127.0.0.1"
     assert (sim.scenario, sim.dt, sim.duration) == (args.scenario, args.dt, args.duration)
     assert (sim.port_base, sim.autopilot_timeout) == (args.sim_port_base, args.autopilot_timeout)
     assert (sim.realtime, sim.spin_ms, sim.spawn) == (args.realtime, args.spin_ms, args.spawn)
@@ -74,8 +77,10 @@ def test_every_child_parses_what_the_launcher_builds(name: str) -> None:
     assert sim.rrd == OUT / "sim.rrd"
 
     for vessel in scenario.vessels:
-        ap = autopilot_cli.parser().parse_args(launch.autopilot_argv(args, vessel.id))
+        argv = launch.autopilot_argv(args, scenario, vessel.id, placement)
+        ap = autopilot_cli.parser().parse_args(argv)
         assert ap.id == vessel.id
+        assert (ap.host, ap.bind) == ("127.0.0.1", "127.0.0.1")
         assert (ap.scenario, ap.dt, ap.gains) == (args.scenario, args.dt, args.gains)
         assert ap.controller == args.controller
         assert (ap.sim_port_base, ap.gcs_port_base) == (args.sim_port_base, args.gcs_port_base)
@@ -86,12 +91,17 @@ def test_every_child_parses_what_the_launcher_builds(name: str) -> None:
             assert ap.zenoh_mode == "client"
             assert (ap.zenoh_listen, ap.zenoh_connect) == (["none"], [args.zenoh_router])
         else:
-            assert (ap.zenoh_mode, ap.zenoh_port_base) == ("peer", args.zenoh_port_base)
+            own = args.zenoh_port_base + scenario.index[vessel.id]
+            assert ap.zenoh_mode == "peer"
+            assert ap.zenoh_listen == [f"tcp/127.0.0.1:{own}"]
+            if vessel.leader is not None:
+                leader = args.zenoh_port_base + scenario.index[vessel.leader]
+                assert ap.zenoh_connect == [f"tcp/127.0.0.1:{leader}"]
         key = args.signing_key.resolve() if args.signing_key else None
         assert ap.signing_key == key
         assert not ap.armed_at_start  # the ground station arms the fleet
 
-    gcs = gcs_cli.parser().parse_args(launch.gcs_argv(args, scenario, OUT))
+    gcs = gcs_cli.parser().parse_args(launch.gcs_argv(args, scenario, OUT, placement))
     assert gcs.listen == ("127.0.0.1", args.gcs_port)
     assert gcs.headless != args.gcs
     assert gcs.start and gcs.expect == len(scenario.vessels)
@@ -100,5 +110,5 @@ def test_every_child_parses_what_the_launcher_builds(name: str) -> None:
     assert gcs.signing_key == (args.signing_key.resolve() if args.signing_key else None)
 
     if args.zenoh_router:
-        router = router_cli.parser().parse_args(launch.router_argv(args))
+        router = router_cli.parser().parse_args(launch.router_argv(placement))
         assert router.listen == [args.zenoh_router]

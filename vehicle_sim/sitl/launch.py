@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -42,8 +43,9 @@ from vehicle_sim.plant.scenario import (
     Scenario,
 )
 from vehicle_sim.plant.scenario_options import add_scenario_options, scenario_from_args
+from vehicle_sim.sitl.hosts import HostPlan, Placement, load_host_plan
 from vehicle_sim.wire.faults import LinkFaults, ProcessAction, ProcessFault
-from vehicle_sim.wire.signing import generate_key_file, read_key_file
+from vehicle_sim.wire.signing import generate_key_file, read_key_file, require_signing
 from vehicle_sim.wire.sitl_protocol import GCS_ADDRESS, GCS_PORT_BASE, SIM_PORT_BASE
 
 READY_TIMEOUT_S = 30.0
@@ -85,6 +87,23 @@ def parser() -> argparse.ArgumentParser:
         action="store_true",
         help="the ground station's live table and prompt in this terminal (default: it runs "
         "headless, recording DIR/gcs.tlog); quitting it ends the run",
+    )
+    p.add_argument(
+        "--hosts",
+        type=Path,
+        metavar="FILE",
+        help="a stack over several hosts (README, 'Several hosts'): print, per host, the "
+        "commands to start there; a file whose every address is loopback runs here",
+    )
+    p.add_argument(
+        "--print-commands",
+        action="store_true",
+        help="print each process's command (per host with --hosts) and start nothing",
+    )
+    p.add_argument(
+        "--insecure-ground",
+        action="store_true",
+        help="allow unsigned ground-station links beyond loopback (--hosts): warns",
     )
     p.add_argument("--autopilot-timeout", type=positive_float, default=1.0)
     add_spin_option(p)
@@ -247,7 +266,9 @@ class FaultSchedule:
             else:
                 self.restarts[vid] += 1
                 name = f"autopilot-{vid}-restart{self.restarts[vid]}"
-                self.stack.start(name, "autopilot.cli", [*self.args[vid], "--armed-at-start"])
+                self.stack.start(
+                    name, PROGRAMS["autopilot"][1], [*self.args[vid], "--armed-at-start"]
+                )
                 self.current[vid] = name
                 self._note(f"vessel {vid}'s autopilot restarted at t = {t_s:.1f} s")
 
@@ -277,19 +298,22 @@ def _wait_ready(stack: Stack, name: str, proc: subprocess.Popen[str]) -> None:
         event.clear()
 
 
-def gcs_argv(args: argparse.Namespace, scenario: Scenario, out: Path) -> list[str]:
+def gcs_argv(
+    args: argparse.Namespace, scenario: Scenario, out: Path, placement: Placement
+) -> list[str]:
     """asv-gcs's arguments: listening before any vessel exists, it records DIR/gcs.tlog
     and DIR/gcs.rrd and arms every vessel in its boot mode once all are seen; headless
     unless --gcs."""
     return [
         "--listen",
-        f"127.0.0.1:{args.gcs_port}",
+        f"{placement.ground_station}:{args.gcs_port}",
         "--tlog",
         str(out / "gcs.tlog"),
         "--start",
         "--expect",
         str(len(scenario.vessels)),
         *_signing_argv(args),
+        *(["--insecure"] if args.insecure_ground else []),
         "--rrd",
         str(out / RRD_PARTS[1]),
         "--scenario",
@@ -300,10 +324,12 @@ def gcs_argv(args: argparse.Namespace, scenario: Scenario, out: Path) -> list[st
     ]
 
 
-def sim_argv(args: argparse.Namespace, out: Path) -> list[str]:
+def sim_argv(args: argparse.Namespace, out: Path, placement: Placement) -> list[str]:
     """asv-sim's arguments: it starts step 0 once the ground station armed every vessel."""
     return [
         *_run_argv(args),
+        "--host",
+        placement.simulator,
         "--duration",
         str(args.duration),
         "--port-base",
@@ -328,31 +354,44 @@ def sim_argv(args: argparse.Namespace, out: Path) -> list[str]:
     ]
 
 
-def router_argv(args: argparse.Namespace) -> list[str]:
-    """asv-router's arguments (only with --zenoh-router)."""
-    return ["--listen", args.zenoh_router]
+def router_argv(placement: Placement) -> list[str]:
+    """asv-router's arguments (only when the stack has a router)."""
+    assert placement.router_endpoint is not None
+    return ["--listen", placement.router_endpoint]
 
 
-def autopilot_argv(args: argparse.Namespace, vessel_id: int) -> list[str]:
-    """Vessel `vessel_id`'s asv-autopilot arguments: a peer of the Zenoh mesh, or with
-    --zenoh-router a client of the router only; it boots disarmed (the GCS arms it)."""
-    if args.zenoh_router:
+def autopilot_argv(
+    args: argparse.Namespace, scenario: Scenario, vessel_id: int, placement: Placement
+) -> list[str]:
+    """Vessel `vessel_id`'s asv-autopilot arguments, bound to its own address: a Zenoh
+    peer listening there that connects to its leader's listener, or a client of the
+    router only; it boots disarmed (the GCS arms it)."""
+    own = placement.vessel(vessel_id)
+    if placement.router_endpoint is not None:
         zenoh = ["--zenoh-mode", "client", "--zenoh-listen", "none"]
-        zenoh += ["--zenoh-connect", args.zenoh_router]
+        zenoh += ["--zenoh-connect", placement.router_endpoint]
     else:
-        zenoh = ["--zenoh-port-base", str(args.zenoh_port_base)]
+        zenoh = ["--zenoh-listen", _zenoh_endpoint(args, scenario, vessel_id, own)]
+        leader = scenario.vessel(vessel_id).leader
+        if leader is not None:
+            endpoint = _zenoh_endpoint(args, scenario, leader, placement.vessel(leader))
+            zenoh += ["--zenoh-connect", endpoint]
     return [
         *_run_argv(args),
         "--id",
         str(vessel_id),
         "--gains",
         args.gains,
+        "--host",
+        placement.simulator,
+        "--bind",
+        own,
         "--sim-port-base",
         str(args.sim_port_base),
         "--gcs-port-base",
         str(args.gcs_port_base),
         "--gcs-address",
-        f"127.0.0.1:{args.gcs_port}",
+        f"{placement.ground_station}:{args.gcs_port}",
         *zenoh,
         "--zenoh-faults",
         args.zenoh_faults,
@@ -363,7 +402,15 @@ def autopilot_argv(args: argparse.Namespace, vessel_id: int) -> list[str]:
         "--spin-ms",
         str(args.spin_ms),
         *_signing_argv(args),
+        *(["--insecure-ground"] if args.insecure_ground else []),
     ]
+
+
+def _zenoh_endpoint(
+    args: argparse.Namespace, scenario: Scenario, vessel_id: int, address: str
+) -> str:
+    """The Zenoh listener of vessel `vessel_id`: its address, zenoh-port-base + its index."""
+    return f"tcp/{address}:{args.zenoh_port_base + scenario.index[vessel_id]}"
 
 
 def _run_argv(args: argparse.Namespace) -> list[str]:
@@ -388,30 +435,32 @@ def _prepare_signing(args: argparse.Namespace) -> None:
 
 
 def _start_gcs(
-    args: argparse.Namespace, scenario: Scenario, out: Path, stack: Stack
+    args: argparse.Namespace, scenario: Scenario, out: Path, stack: Stack, placement: Placement
 ) -> subprocess.Popen[str]:
     """The ground station, in this terminal with --gcs, else headless once it is ready."""
-    argv = gcs_argv(args, scenario, out)
+    argv = gcs_argv(args, scenario, out, placement)
     if args.gcs:
-        return stack.start("gcs", "gcs.cli", argv, terminal=True)
-    gcs = stack.start("gcs", "gcs.cli", argv, pipe_stdout=True)
+        return stack.start("gcs", PROGRAMS["gcs"][1], argv, terminal=True)
+    gcs = stack.start("gcs", PROGRAMS["gcs"][1], argv, pipe_stdout=True)
     _wait_ready(stack, "gcs", gcs)
     return gcs
 
 
 def _start_fleet(
-    args: argparse.Namespace, scenario: Scenario, out: Path, stack: Stack
+    args: argparse.Namespace, scenario: Scenario, out: Path, stack: Stack, placement: Placement
 ) -> tuple[subprocess.Popen[str], dict[int, list[str]]]:
-    """The simulator (ready), the router if asked for (ready), one autopilot per vessel;
-    the simulator's process and each vessel's autopilot arguments."""
-    sim = stack.start("sim", "vehicle_sim.sitl.sim_cli", sim_argv(args, out), pipe_stdout=True)
+    """The simulator (ready), the router if there is one (ready), one autopilot per
+    vessel; the simulator's process and each vessel's autopilot arguments."""
+    sim_args = sim_argv(args, out, placement)
+    sim = stack.start("sim", PROGRAMS["sim"][1], sim_args, pipe_stdout=True)
     _wait_ready(stack, "sim", sim)
-    if args.zenoh_router:
-        router = stack.start("router", "autopilot.router_cli", router_argv(args), pipe_stdout=True)
+    if placement.router_endpoint is not None:
+        router_args = router_argv(placement)
+        router = stack.start("router", PROGRAMS["router"][1], router_args, pipe_stdout=True)
         _wait_ready(stack, "router", router)
-    autopilots = {v.id: autopilot_argv(args, v.id) for v in scenario.vessels}
+    autopilots = {v.id: autopilot_argv(args, scenario, v.id, placement) for v in scenario.vessels}
     for vid, argv in autopilots.items():
-        stack.start(f"autopilot-{vid}", "autopilot.cli", argv)
+        stack.start(f"autopilot-{vid}", PROGRAMS["autopilot"][1], argv)
     return sim, autopilots
 
 
@@ -426,14 +475,101 @@ def _main(argv: list[str] | None) -> int:
     for f in process_faults:
         if f.vessel_id not in scenario.index:
             raise ConfigError(f"--{f.action.value}: no vessel {f.vessel_id} in {scenario.name}")
-    out = output_dir(args.out or Path("runs") / f"sitl-{scenario.name}").resolve()
+    placement, plan = _placement(args, scenario)
+    for address in (placement.ground_station, *placement.vessels.values()):  # ground links
+        require_signing(
+            address,
+            bool(args.signing_key or args.generate_key),
+            args.insecure_ground,
+            "a ground-station link",
+            "--insecure-ground",
+        )
+    out = (args.out or Path("runs") / f"sitl-{scenario.name}").resolve()
+    if args.print_commands or not placement.on_one_host:
+        _prepare_signing(args)
+        _print_commands(args, scenario, out, placement, plan)
+        return 0
+    output_dir(out)
     _prepare_signing(args)
     stack = Stack(out)
     try:
-        return _run(args, scenario, out, stack, process_faults)
+        return _run(args, scenario, out, stack, process_faults, placement)
     finally:
         stack.stop()
         _merge_recordings(out)
+
+
+def _placement(args: argparse.Namespace, scenario: Scenario) -> tuple[Placement, HostPlan | None]:
+    """Where each process runs: the host file's plan, or all on loopback."""
+    if args.hosts is None:
+        return Placement(router_endpoint=args.zenoh_router), None
+    if args.zenoh_router:
+        raise ConfigError("--zenoh-router and --hosts: give the router in the host file")
+    plan = load_host_plan(args.hosts, scenario)
+    return plan.placement, plan
+
+
+# the console script and the module of each kind of process, in the order to start them
+PROGRAMS = {
+    "gcs": ("asv-gcs", "gcs.cli"),
+    "router": ("asv-router", "autopilot.router_cli"),
+    "sim": ("asv-sim", "vehicle_sim.sitl.sim_cli"),
+    "autopilot": ("asv-autopilot", "autopilot.cli"),
+}
+
+
+def host_commands(
+    args: argparse.Namespace,
+    scenario: Scenario,
+    out: Path,
+    placement: Placement,
+    plan: HostPlan | None,
+) -> list[tuple[str, list[list[str]]]]:
+    """(host, its commands in the order to start them), hosts in the order to start
+    them: the ground station's and the router's first, then the simulator's, then
+    the autopilots'. Without a host file, one host: "this host"."""
+    commands: dict[str, list[list[str]]] = {}
+
+    def add(host: str, program: str, argv: list[str]) -> None:
+        commands.setdefault(host, []).append([PROGRAMS[program][0], *argv])
+
+    names = (
+        (plan.ground_station, plan.router, plan.simulator)
+        if plan is not None
+        else ("this host",) * 3
+    )
+    add(names[0], "gcs", gcs_argv(args, scenario, out, placement))
+    if placement.router_endpoint is not None:
+        add(names[1] or names[0], "router", router_argv(placement))
+    add(names[2], "sim", sim_argv(args, out, placement))
+    for v in scenario.vessels:
+        host = "this host"
+        if plan is not None:
+            host = next(h.name for h in plan.hosts if v.id in h.vessels)
+        add(host, "autopilot", autopilot_argv(args, scenario, v.id, placement))
+    return list(commands.items())
+
+
+def _print_commands(
+    args: argparse.Namespace,
+    scenario: Scenario,
+    out: Path,
+    placement: Placement,
+    plan: HostPlan | None,
+) -> None:
+    """Per host, the commands that start its processes (the user runs them: ssh,
+    systemd, containers); nothing is started here."""
+    print(
+        f"# {scenario.name}: start the hosts in this order, each command in the foreground "
+        "(one terminal, service or container per line); the simulator waits "
+        "--connect-timeout s (30) for every autopilot. The scenario file, the key file and "
+        "the run directory are named by the same paths on every host."
+    )
+    for host, lines in host_commands(args, scenario, out, placement, plan):
+        address = f" ({plan.host(host).address})" if plan is not None else ""
+        print(f"# host {host}{address}")
+        for line in lines:
+            print(shlex.join(line))
 
 
 def _merge_recordings(out: Path) -> None:
@@ -452,9 +588,10 @@ def _run(
     out: Path,
     stack: Stack,
     process_faults: list[ProcessFault],
+    placement: Placement,
 ) -> int:
-    gcs = _start_gcs(args, scenario, out, stack)
-    sim, autopilot_args = _start_fleet(args, scenario, out, stack)
+    gcs = _start_gcs(args, scenario, out, stack, placement)
+    sim, autopilot_args = _start_fleet(args, scenario, out, stack, placement)
     schedule = FaultSchedule(process_faults, stack, autopilot_args)
     steps = round(args.duration / args.dt) + 1
     bar = tqdm(

@@ -21,6 +21,7 @@ from vehicle_sim.base.cli_common import (
     run_main,
     spin_seconds,
 )
+from vehicle_sim.base.udp import LOOPBACK, check_local_address
 from vehicle_sim.output.recording_options import add_recording_options, recorder_from_args
 from vehicle_sim.output.run_output import TrajectoryWriter
 from vehicle_sim.plant.scenario_options import add_scenario_options, scenario_from_args
@@ -33,7 +34,7 @@ from vehicle_sim.wire.sitl_protocol import SIM_PORT_BASE
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="asv-sim", description="SITL simulator for a formation.")
     add_scenario_options(p, controller=False)
-    p.add_argument("--host", default="127.0.0.1", help="address to bind (127.0.0.1)")
+    p.add_argument("--host", default=LOOPBACK, help=f"address to bind ({LOOPBACK})")
     p.add_argument(
         "--port-base",
         type=port_number,
@@ -77,6 +78,7 @@ def _percentile(values: list[float], q: float) -> float | None:
 
 def _main(argv: list[str] | None) -> int:
     args = parser().parse_args(argv)
+    check_local_address(args.host, "--host")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     scenario = scenario_from_args(args)
     out = output_dir(args.out)

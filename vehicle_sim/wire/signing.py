@@ -20,12 +20,14 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import logging
 import os
 import secrets
 import time
 from pathlib import Path
 
 from vehicle_sim.base.errors import ConfigError
+from vehicle_sim.base.udp import is_loopback
 from vehicle_sim.wire.sitl_protocol import mavlink
 
 MIN_PASSPHRASE = 8
@@ -75,6 +77,25 @@ def generate_key_file(path: Path) -> None:
     with os.fdopen(fd, "w", encoding="ascii") as f:
         os.fchmod(fd, 0o600)  # whatever the umask
         f.write(secrets.token_hex(32) + "\n")
+
+
+def require_signing(host: str, signed: bool, insecure: bool, what: str, flag: str) -> None:
+    """A ground-station link bound to `host` beyond loopback must be signed: a ConfigError
+    unless it is, or the user asked for it unsigned with `flag` (then a warning)."""
+    if is_loopback(host) or signed:
+        return
+    if not insecure:
+        raise ConfigError(
+            f"{what} on {host} is reachable from other hosts: sign it (--signing-key FILE) "
+            f"or pass {flag} to run it unsigned"
+        )
+    logging.getLogger("asv-signing").warning(
+        "%s on %s is UNSIGNED and reachable from other hosts (%s): anyone on the network "
+        "can command the vessels",
+        what,
+        host,
+        flag,
+    )
 
 
 def signing_timestamp() -> int:
