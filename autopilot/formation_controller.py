@@ -39,10 +39,10 @@ import numpy as np
 from numba import njit
 
 from autopilot.gains import FormationGains
-from autopilot.los import wrap
-from vehicle_sim.model import (
+from vehicle_sim.base.arrays import FloatArray, IntArray
+from vehicle_sim.plant.los import wrap
+from vehicle_sim.plant.model import (
     ActuatorLimits,
-    FloatArray,
     ModelParams,
     VesselModel,
     hull_force,
@@ -513,7 +513,7 @@ class FormationController:
         nu: FloatArray,
         s: FloatArray,
         s_c: FloatArray,
-        vessel_ids: FloatArray,
+        vessel_ids: IntArray,
     ) -> FormationState:
         """Start in the measured geometry, filters at their first virtual controls.
 

@@ -18,7 +18,6 @@ and then holds the point against the disturbance.
 
 from __future__ import annotations
 
-import enum
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -28,65 +27,10 @@ import numpy as np
 from numba import njit
 
 from autopilot.gains import LeaderGains
-from autopilot.los import wrap
-from vehicle_sim.model import ActuatorLimits, FloatArray, ModelParams, VesselModel, hull_force
-
-
-@dataclass(frozen=True)
-class LinePath:
-    """Straight line along the initial heading."""
-
-    speed_m_s: float
-
-
-@dataclass(frozen=True)
-class SinePath:
-    """Sinusoid about the initial heading: offset A·sin(2π·a/λ) to starboard."""
-
-    speed_m_s: float
-    amplitude_m: float
-    wavelength_m: float
-
-
-@dataclass(frozen=True)
-class CirclePath:
-    """Circle tangent to the initial heading; clockwise (turning to starboard) if radius > 0."""
-
-    speed_m_s: float
-    radius_m: float
-
-
-class PathEnd(enum.Enum):
-    """What a waypoint path does after its last waypoint."""
-
-    CONTINUE = "continue"  # straight on along the last leg, at its speed
-    STOP = "stop"  # come to rest at the last waypoint and hold it
-
-
-@dataclass(frozen=True)
-class WaypointPath:
-    """Polyline from the start position through NED waypoints.
-
-    Leg k runs from the previous point (the start position for k = 0) to waypoints_ne[k]
-    at leg_speeds_m_s[k] (empty: speed_m_s on every leg); after the last waypoint, `end`.
-    """
-
-    speed_m_s: float
-    waypoints_ne: tuple[tuple[float, float], ...]
-    leg_speeds_m_s: tuple[float, ...] = ()
-    end: PathEnd = PathEnd.CONTINUE
-
-    def __post_init__(self) -> None:
-        if self.leg_speeds_m_s and len(self.leg_speeds_m_s) != len(self.waypoints_ne):
-            raise ValueError("leg_speeds_m_s needs one speed per waypoint (or none)")
-
-    @property
-    def leg_speeds(self) -> tuple[float, ...]:
-        """The speed of every leg, m/s."""
-        return self.leg_speeds_m_s or (self.speed_m_s,) * len(self.waypoints_ne)
-
-
-Path = LinePath | SinePath | CirclePath | WaypointPath
+from vehicle_sim.base.arrays import FloatArray, IntArray
+from vehicle_sim.plant.los import wrap
+from vehicle_sim.plant.model import ActuatorLimits, ModelParams, VesselModel, hull_force
+from vehicle_sim.plant.paths import CirclePath, Path, PathEnd, SinePath, WaypointPath
 
 _LINE, _SINE, _CIRCLE, _WAYPOINTS = 0, 1, 2, 3
 
@@ -143,14 +87,14 @@ class PathGeometry:
 class LeaderKernel(NamedTuple):
     """The constants of L leaders' autopilots, as the compiled step takes them."""
 
-    kind: FloatArray  # (L,) _LINE, _SINE, _CIRCLE or _WAYPOINTS
+    kind: IntArray  # (L,) _LINE, _SINE, _CIRCLE or _WAYPOINTS
     leg_speed: FloatArray  # (L, W) path speed U of each leg, m/s
     stop: FloatArray  # (L,) bool: come to rest at the end of the waypoints
     shape: FloatArray  # (L, 2)
     p0: FloatArray  # (L, 2)
     t0: FloatArray  # (L, 2)
     n0: FloatArray  # (L, 2)
-    segments: FloatArray  # (L,)
+    segments: IntArray  # (L,)
     points: FloatArray  # (L, W + 1, 2)
     seg_dir: FloatArray  # (L, W, 2)
     cum: FloatArray  # (L, W + 1)
@@ -270,6 +214,8 @@ def leader_kernel(
 
 @dataclass(frozen=True)
 class LeaderState:
+    """The leader autopilots' own states: path parameter and the two integrators."""
+
     path_param: FloatArray  # (L,) a
     surge_integral: FloatArray  # (L,) ∫(U − u) dt, m
     heading_integral: FloatArray  # (L,) ∫ψ_e dt, rad·s
@@ -281,6 +227,8 @@ class LeaderState:
 
 @dataclass(frozen=True)
 class LeaderOutput:
+    """What one step of the leader autopilots gives: the command and its guidance terms."""
+
     tau: FloatArray  # (L, 2)
     heading_ref_rad: FloatArray  # (L,)
     cross_track_m: FloatArray  # (L,)

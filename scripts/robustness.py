@@ -12,7 +12,7 @@ Writes to the output directory:
     robustness.png    worst steady error and worst steady max |r| per scenario and law,
                       non-converged runs marked
 
-"Converged" is `vehicle_sim.metrics.converged` (no spin, saturation after 10 s at most 5 %,
+"Converged" is `vehicle_sim.output.metrics.converged` (no spin, saturation after 10 s at most 5 %,
 steady error finite and at most 1 m). The stop check (robust-stop): from 30 s after the
 leader reached its last waypoint to the end of the run, every follower within 0.5 m of
 its slot with speed < 0.02 m/s and |r| < 0.02 rad/s, instantaneous and as 10 s means.
@@ -36,12 +36,12 @@ import numpy as np
 from tqdm import tqdm
 
 from autopilot.gains import gains_by_name
-from autopilot.leader import WaypointPath
-from vehicle_sim.cli_common import output_dir, positive_float
-from vehicle_sim.inprocess import MeasurementNoise, RunRecord, run
-from vehicle_sim.metrics import FollowerMetrics
-from vehicle_sim.run_output import fleet_metrics
-from vehicle_sim.scenario import ControllerKind, load_scenario
+from vehicle_sim.base.cli_common import output_dir, positive_float
+from vehicle_sim.output.metrics import FollowerMetrics
+from vehicle_sim.output.run_output import fleet_metrics
+from vehicle_sim.plant.paths import WaypointPath
+from vehicle_sim.plant.scenario import ControllerKind, load_scenario
+from vehicle_sim.runs.inprocess import MeasurementNoise, RunRecord, run
 
 LAWS = (ControllerKind.NN_DSC, ControllerKind.NN_DSC_OBSERVER, ControllerKind.MODEL_BASED)
 STOP_SETTLE_S = 30.0  # the stop check starts this long after the leader stopped
@@ -85,6 +85,8 @@ SUITE = (
 
 @dataclass(frozen=True)
 class Result:
+    """One scenario of the suite run with one law: its followers' metrics."""
+
     case: Case
     law: ControllerKind
     followers: list[FollowerMetrics]

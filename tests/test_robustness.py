@@ -15,14 +15,14 @@ import pytest
 
 from autopilot.fleet import FleetControl
 from autopilot.gains import DEFAULT, PAPER
-from autopilot.leader import PathEnd, WaypointPath
-from vehicle_sim.dynamics import Dynamics
-from vehicle_sim.errors import ConfigError
-from vehicle_sim.inprocess import run
-from vehicle_sim.metrics import SPIN_REV_MAX, converged, net_turn_rev
-from vehicle_sim.model import DO_PAN, MIC2004, sway_zero_rad_s
-from vehicle_sim.run_output import fleet_metrics
-from vehicle_sim.scenario import load_scenario, parse_scenario
+from vehicle_sim.base.errors import ConfigError
+from vehicle_sim.output.metrics import SPIN_REV_MAX, converged, net_turn_rev
+from vehicle_sim.output.run_output import fleet_metrics
+from vehicle_sim.plant.dynamics import Dynamics
+from vehicle_sim.plant.model import DO_PAN, MIC2004, sway_zero_rad_s
+from vehicle_sim.plant.paths import PathEnd, WaypointPath
+from vehicle_sim.plant.scenario import load_scenario, parse_scenario
+from vehicle_sim.runs.inprocess import run
 
 DT = 0.01
 
@@ -162,7 +162,7 @@ def test_cli_refuses_bad_waypoint_keys_with_one_line_and_exit_2(tmp_path, case):
     path = tmp_path / "wp.toml"
     path.write_text(WAYPOINT_LEADER.format(extra=extra), encoding="utf-8")
     proc = subprocess.run(
-        [sys.executable, "-m", "vehicle_sim.run_cli", "--scenario", str(path), "--quiet"],
+        [sys.executable, "-m", "vehicle_sim.runs.run_cli", "--scenario", str(path), "--quiet"],
         capture_output=True,
         text=True,
         cwd=tmp_path,
@@ -203,7 +203,7 @@ def test_leader_stops_at_the_last_waypoint_and_stays():
 def test_cli_names_the_followers_that_did_not_converge(tmp_path):
     out = tmp_path / "o"
     proc = subprocess.run(
-        [sys.executable, "-m", "vehicle_sim.run_cli", "--scenario", "paper-line", "--gains",
+        [sys.executable, "-m", "vehicle_sim.runs.run_cli", "--scenario", "paper-line", "--gains",
          "paper", "--duration", "60", "--out", str(out), "--no-figures", "--quiet"],
         capture_output=True, text=True, cwd=tmp_path, timeout=300,
     )  # fmt: skip
