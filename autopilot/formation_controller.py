@@ -22,6 +22,19 @@ the leader's motion (unknown):
 with λ − λ̂ wrapped to [−π, π). ψ̄ and ū follow from ω̄ by (21)-(22) with λ̂ for λ,
 and ϱ̂ of (20) is not adapted (it stays at ϱ̂(0) = 0).
 
+The `default` preset adds, for every law (README, "Formation robustness"; all off in
+`paper`, which is the law as printed):
+
+    (S1) k_s → κ k_s, κ = sat_[κmin, κmax](c ‖Δ̂_L‖/U_ref)     speed scheduling
+    (S2) ψ̄ = ψ_d + w·(ψ̄ of (21) − ψ_d), w = sat_[0,1]((‖ω̄‖ − ε)/Δε)   heading ramp
+    (S3) a follower whose leader is a follower: c = min(η, c_chain), its own L1, L2, and
+         (19) − Δ̂_L                                             string stability
+    (S4) c = η = min(1, z/z_ref), z = U/|v/r| of the hull; (19) − Δ̂_L if η < 1
+    (S5) (19) on ŝ instead of s                                   measurement noise
+
+so the observer (O1)-(O2) runs for every follower of that preset (only (O4) followers
+report Δ̂ in FormationOutput).
+
 The step is one compiled (numba) kernel, a loop over followers, so that F = 1
 costs microseconds, not the per-call overhead of dozens of small array operations.
 Gains are per follower (one row of a structured array each): the followers of the runs

@@ -57,12 +57,12 @@ class FormationGains:
     # rad/s (README, "Beyond the paper: nn-dsc-observer": faster buys little, costs noise).
     eso_l1: tuple[float, float] = (2.0, 2.0)
     eso_l2: tuple[float, float] = (1.0, 1.0)
+    # (S2) (beyond the paper): above omega_deadband_m_s, the heading offset ψ̄ − ψ_d of (21)
+    # is scaled by (‖ω̄‖ − deadband)/ramp until ‖ω̄‖ = deadband + ramp (m/s; 0: no ramp).
+    omega_ramp_m_s: float = 0.0
     # Speed scheduling (S1) of k_s (beyond the paper): k_s·κ, κ = ‖Δ̂_L‖/U_ref clipped to
     # speed_schedule_range, Δ̂_L the leader's velocity estimated by the observer (O1)-(O2)
     # (which then runs for every law). U_ref = 0: off, k_s as it is (the `paper` preset).
-    # (S2): above omega_deadband_m_s, the heading offset ψ̄ − ψ_d of (21) is scaled by
-    # (‖ω̄‖ − deadband)/ramp until ‖ω̄‖ = deadband + ramp (m/s; 0: no ramp)
-    omega_ramp_m_s: float = 0.0
     speed_schedule_ref_m_s: float = 0.0
     speed_schedule_range: tuple[float, float] = (1.0, 1.0)
     # String-stable treatment (S3) of a chained follower, one whose leader is itself a
@@ -77,8 +77,8 @@ class FormationGains:
     chained: bool = False
     # Hull scaling (S4) (beyond the paper): k_s·η, η = min(1, z/z_ref), z the right-half-plane
     # zero U/|v/r| of the scenario's hull in a steady turn at U = speed_schedule_ref_m_s
-    # (0.3 m/s if that is 0) and r = 0.2 rad/s (`vehicle_sim.plant.model.sway_zero_rad_s`); z_ref =
-    # hull_zero_ref_rad_s (0: off).
+    # (0.3 m/s if that is 0) and r = 0.2 rad/s (`vehicle_sim.plant.model.sway_zero_rad_s`);
+    # z_ref = hull_zero_ref_rad_s (0: off).
     hull_zero_ref_rad_s: float = 0.0
     # (S5) (beyond the paper): the law (19) runs on the observer's ŝ of (O1) instead of the
     # measured s, as (O4) does: measurement noise then does not enter ψ̄ one for one.
