@@ -201,12 +201,13 @@ def _main(argv: list[str] | None) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda s, _frame: signals.append(s))
     logging.getLogger("asv-autopilot").info(
-        "vessel %d (%s) up: simulator %s:%d, ground station link 127.0.0.1:%d (telemetry to %s, "
+        "vessel %d (%s) up: simulator %s:%d, ground station link %s:%d (telemetry to %s, "
         "%s), zenoh listen %s",
         args.id,
         f"follower of {spec.leader}" if spec.leader is not None else "leader",
         args.host,
         args.sim_port_base + index,
+        args.bind,
         ground.port,
         args.gcs_address,
         "signed" if signing_key else "unsigned",

@@ -137,7 +137,7 @@ def parse_host_plan(data: dict[str, Any], scenario: Scenario, where: str) -> Hos
         for other in hosts:
             if other.name == name:
                 raise ConfigError(f"{where}: host {name!r} is named twice")
-            if other.address == address:
+            if other.address == address and not is_loopback(address):
                 raise ConfigError(f"{where}: hosts {other.name!r} and {name!r} share {address}")
         vessels = entry.get("vessels", [])
         if not isinstance(vessels, list) or not all(type(v) is int for v in vessels):
