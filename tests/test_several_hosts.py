@@ -7,6 +7,7 @@ station alone; every address exists only inside the namespaces."""
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -127,15 +128,20 @@ def test_formation_over_namespaces(tmp_path: Path) -> None:
             before_cut = sim.progress()
             net.set_link(hosts["boat-a"], up=False)
             cut_s = time.time()
+            measured: dict[str, dict[int, float]] = {"failsafe_after_s": {}, "back_after_s": {}}
             for vid in (2, 3, 4):
                 line, _ = wait_for_log(out / f"autopilot-{vid}.log", "-> FAILSAFE", 60)
                 seen = log_time(line)
                 assert seen is not None and seen - cut_s < 3.0, (vid, line, cut_s)
+                measured["failsafe_after_s"][vid] = seen - cut_s
             sim.wait_progress(before_cut + CUT_FOR_STEPS, 600)
             net.set_link(hosts["boat-a"], up=True)
+            back_s = time.time()
             # ...and fly in formation again once it is back
             for vid in (2, 3, 4):
-                wait_for_log(out / f"autopilot-{vid}.log", "FAILSAFE -> FORMATION", 120)
+                line, _ = wait_for_log(out / f"autopilot-{vid}.log", "FAILSAFE -> FORMATION", 120)
+                measured["back_after_s"][vid] = (log_time(line) or back_s) - back_s
+            (out / "measured.json").write_text(json.dumps(measured), encoding="utf-8")
             sim.wait_line("DONE", 900)
             assert sim.popen.wait(60) == 0
         finally:
