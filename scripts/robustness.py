@@ -201,7 +201,8 @@ def markdown(results: list[Result], args: argparse.Namespace, wall_s: float) -> 
         "|---|---|---|",
         *chain_ratios(results),
         "",
-        f"Stop, robust-stop: from {STOP_SETTLE_S:g} s after the leader stopped to the end",
+        f"Stop, robust-stop: from {STOP_SETTLE_S:g} s after the leader reached its last waypoint"
+        " (within 0.5 m) to the end",
         "",
         "| law | leader at its last waypoint (s) | max speed (m/s) | max \\|r\\| (rad/s) "
         "| max 10 s mean speed (m/s) | max 10 s mean \\|r\\| (rad/s) | max slot error (m) "
