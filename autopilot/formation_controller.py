@@ -31,6 +31,7 @@ The `default` preset adds, for every law (README, "Formation robustness"; all of
          (19) − Δ̂_L                                             string stability
     (S4) c = η = min(1, z/z_ref), z = U/|v/r| of the hull; (19) − Δ̂_L if η < 1
     (S5) (19) on ŝ instead of s                                   measurement noise
+    (S6) k_ν1 → k_ν1 (1 + β(1 − w)), w of (S2), in (41) and (54)   at rest
 
 so the observer (O1)-(O2) runs for every follower of that preset (only (O4) followers
 report Δ̂ in FormationOutput).
@@ -95,6 +96,7 @@ class _Gains(NamedTuple):
     ramp: float  # (S2), m/s
     feedforward: bool  # (S3): (19) − Δ̂_L
     on_s_hat: bool  # (S5): (19) on the observer's ŝ
+    rest_k_nu: float  # (S6): k_ν1·(1 + rest_k_nu·(1 − w))
     l1_1: float  # L1 of (O1), 1/s
     l1_2: float
     l2_1: float  # L2 of (O2), 1/s²
@@ -160,6 +162,7 @@ def _kernel_gains(gains: FormationGains, limits: ActuatorLimits, model: VesselMo
         ramp=gains.omega_ramp_m_s,
         feedforward=scale < 1.0 and gains.chain_feedforward,
         on_s_hat=gains.law_19_on_s_hat,
+        rest_k_nu=gains.rest_k_nu_gain,
         l1_1=eso_l1[0],
         l1_2=eso_l1[1],
         l2_1=eso_l2[0],
@@ -251,11 +254,11 @@ def _virtual(
     observer: bool,
     delta_l_hat: FloatArray,
     psi_ref: float,
-) -> tuple[float, float, float, float, float, float, float, float]:
+) -> tuple[float, float, float, float, float, float, float, float, float]:
     """Kinematic step of one follower: (15), (19)-(22), or (O4) in place of (19)-(20).
 
     [ρ, λ] is the measured s for (19) and the observer's ŝ for (O4); k_s is κ·k_s of (S1).
-    Returns s_e (2), ṡ_d (2), the derivative of ϱ̂ (2), ψ̄ and ū.
+    Returns s_e (2), ṡ_d (2), the derivative of ϱ̂ (2), ψ̄, ū and the weight w of (S2).
     """
     kappa = _kappa(g, delta_l_hat)
     k_s1, k_s2 = kappa * g.k_s1, kappa * g.k_s2
@@ -287,13 +290,16 @@ def _virtual(
     # below the deadband the heading of ω̄ is meaningless: ψ̄ holds ψ_d; (S2) between it and
     # deadband + ramp the heading offset is scaled down linearly
     speed = math.hypot(w0, w1)
+    weight = 1.0
     if speed < g.deadband:
         offset = 0.0
+        weight = 0.0
     elif speed < g.deadband + g.ramp:
-        offset *= (speed - g.deadband) / g.ramp
+        weight = (speed - g.deadband) / g.ramp
+        offset *= weight
     psi_bar = psi_ref + offset
     u_bar = math.cos(psi_bar - lam) * w0 + math.sin(psi_bar - lam) * w1  # (22)
-    return se0, se1, sd_dot0, sd_dot1, vr_dot0, vr_dot1, psi_bar, u_bar
+    return se0, se1, sd_dot0, sd_dot1, vr_dot0, vr_dot1, psi_bar, u_bar, weight
 
 
 @njit(cache=True)
@@ -388,7 +394,7 @@ def formation_kernel(
         g = gains[f]
         # (O4) runs on the observer's ŝ, (19) on the measured s, or on ŝ with (S5)
         obs = s_hat[f] if observer[f] or g.on_s_hat else s[f]
-        se0, se1, sdd0, sdd1, vrd0, vrd1, psi_bar, u_bar = _virtual(
+        se0, se1, sdd0, sdd1, vrd0, vrd1, psi_bar, u_bar, weight = _virtual(
             g,
             obs[0],
             obs[1],
@@ -427,13 +433,15 @@ def formation_kernel(
             xi2 += xi[k] * xi[k]
         # h_i of (41); ‖ξŴᵀσ̂'‖_F is read as ‖ξ‖·‖Ŵᵀσ̂'‖_F (the outer-product norm)
         h = g.k_h * (xi2 * frob + sz2 + 1.0)
+        # (S6): at rest (w of (S2) below 1) a stiffer surge loop; k_ν1 itself when off
+        k_nu1 = g.k_nu1 * (1.0 + g.rest_k_nu * (1.0 - weight)) if g.rest_k_nu > 0.0 else g.k_nu1
         if model_based[f]:
             # (54): τ̄ = M̄[u̇_d, ṙ_d] + C̄ν + D̄ν − k_ν ν̄_e, C̄ν + D̄ν the reduction (6)
             hf = hull_force(p, u, v, r)
-            c0 = g.m11 * u_d_dot + hf[0] - g.k_nu1 * ue
+            c0 = g.m11 * u_d_dot + hf[0] - k_nu1 * ue
             c1 = g.m33_bar * r_d_dot + hf[2] - g.m32_over_m22 * hf[1] - g.k_nu2 * re
         else:
-            c0 = -nn0 - g.k_nu1 * ue - h * ue  # (41)
+            c0 = -nn0 - k_nu1 * ue - h * ue  # (41)
             c1 = -nn1 - g.k_nu2 * re - h * re
         t0 = min(max(c0, g.tau_u_min), g.tau_u_max)
         t1 = min(max(c1, -g.tau_r_max), g.tau_r_max)

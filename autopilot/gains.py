@@ -83,6 +83,11 @@ class FormationGains:
     # (S5) (beyond the paper): the law (19) runs on the observer's ŝ of (O1) instead of the
     # measured s, as (O4) does: measurement noise then does not enter ψ̄ one for one.
     law_19_on_s_hat: bool = False
+    # (S6) (beyond the paper): at rest, the surge gain k_ν1 of (41)/(54) is raised to
+    # k_ν1·(1 + rest_k_nu_gain·(1 − w)), w the weight of the heading ramp (S2) (1 above
+    # deadband + ramp, 0 below the deadband): a follower of a stopped leader holds still
+    # against τ_w (0: off).
+    rest_k_nu_gain: float = 0.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -165,6 +170,7 @@ DEFAULT = replace(
     chain_feedforward=True,
     hull_zero_ref_rad_s=0.65,
     law_19_on_s_hat=True,
+    rest_k_nu_gain=2.0,
 )
 
 PRESETS: dict[str, FormationGains] = {"paper": PAPER, "default": DEFAULT}
@@ -196,3 +202,8 @@ class LeaderGains:
     # PathEnd.STOP: speed reference k_stop·(distance to the last waypoint), 1/s (a leader
     # arriving at 0.3 m/s brakes over the last 1.5 m)
     stop_gain_1_s: float = 0.2
+    # PathEnd.STOP, from the start of braking on (station keeping against τ_w): the surge
+    # gain on U − u and the yaw-rate damping (issue 13: with 30 and 6 the stopped leader
+    # moved at up to 0.066 m/s and 0.093 rad/s under the paper's τ_w)
+    hold_surge_kp: float = 400.0  # N per m/s
+    hold_heading_kd: float = 60.0  # N·m per rad/s

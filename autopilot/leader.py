@@ -13,7 +13,10 @@ closest point lies on. A waypoint path ends either straight on (`PathEnd.CONTINU
 last leg extended, at its speed) or at rest at the last waypoint (`PathEnd.STOP`): the
 speed reference becomes min(U_leg, k_stop·d), d the along-path distance still to go
 (negative past the last waypoint), so the leader brakes over the last U_leg/k_stop metres
-and then holds the point against the disturbance.
+and then holds the point against the disturbance. From the start of braking on, the surge
+gain on U − u and the yaw-rate damping are those of station keeping (`LeaderGains.hold_*`,
+README "Formation robustness", (L2)): with the cruise gains τ_w moved the stopped leader
+at up to 0.066 m/s and 0.093 rad/s.
 """
 
 from __future__ import annotations
@@ -101,6 +104,8 @@ class LeaderKernel(NamedTuple):
     params: ModelParams  # the hull, for the feed-forward d11(U)·U
     lookahead: float
     stop_gain: float  # k_stop, 1/s
+    hold_surge_kp: float  # PathEnd.STOP, braking and at rest: the surge gain, N per m/s
+    hold_heading_kd: float  # PathEnd.STOP, braking and at rest: the yaw-rate gain, N·m per rad/s
     surge_kp: float
     surge_ki: float
     heading_kp: float
@@ -193,14 +198,14 @@ def leader_kernel(
         ref = chi - math.atan(e / k.lookahead)
         heading_err = wrap(ref - psi[i])
         speed = _speed_ref(k, i, a)
+        # (L2) station keeping: once the stop term brakes, stiffer surge and yaw damping
+        hold = k.stop[i] and speed < k.leg_speed[i, _leg(k, i, a)]
+        surge_kp = k.hold_surge_kp if hold else k.surge_kp
+        heading_kd = k.hold_heading_kd if hold else k.heading_kd
         speed_err = speed - nu[i, 0]
         feedforward = hull_force(k.params, max(speed, 0.0), 0.0, 0.0)[0]  # drag d11(U)·U
-        c0 = feedforward + k.surge_kp * speed_err + k.surge_ki * surge_integral[i]
-        c1 = (
-            k.heading_kp * heading_err
-            - k.heading_kd * nu[i, 2]
-            + k.heading_ki * heading_integral[i]
-        )
+        c0 = feedforward + surge_kp * speed_err + k.surge_ki * surge_integral[i]
+        c1 = k.heading_kp * heading_err - heading_kd * nu[i, 2] + k.heading_ki * heading_integral[i]
         t0 = min(max(c0, k.tau_u_min), k.tau_u_max)
         t1 = min(max(c1, -k.tau_r_max), k.tau_r_max)
         # conditional integration: no wind-up while saturated
@@ -264,6 +269,8 @@ class LeaderAutopilot:
             params=model.params,
             lookahead=gains.lookahead_m,
             stop_gain=gains.stop_gain_1_s,
+            hold_surge_kp=gains.hold_surge_kp,
+            hold_heading_kd=gains.hold_heading_kd,
             surge_kp=gains.surge_kp,
             surge_ki=gains.surge_ki,
             heading_kp=gains.heading_kp,

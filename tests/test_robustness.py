@@ -197,6 +197,26 @@ def test_leader_stops_at_the_last_waypoint_and_stays():
     assert np.max(np.abs(x[late, 3])) < 0.01 and np.max(np.abs(x[late, 5])) < 0.01
 
 
+def test_stopped_leader_and_its_follower_hold_still_under_the_disturbance():
+    """(L2) and (S6): with g(ν) and the paper's τ_w on, the leader at its last waypoint and its
+    follower at rest (speed < 0.02 m/s, |r| < 0.02 rad/s at every step) within 0.5 m."""
+    text = WAYPOINT_LEADER.format(extra=', end = "stop"')
+    text = text.replace(
+        "unmodelled = false\ndisturbance = false", "unmodelled = true\ndisturbance = true"
+    )
+    scenario = parse_scenario(text, source="wp.toml")
+    assert scenario.perturbations.disturbance
+    rec = run(scenario, DEFAULT, 110.0, DT)
+    late = rec.t_s > 80.0
+    for vessel in (5, 1):
+        x = rec.states[late, scenario.index[vessel]]
+        assert np.max(np.hypot(x[:, 3], x[:, 4])) < 0.02
+        assert np.max(np.abs(x[:, 5])) < 0.02
+    leader = rec.states[late, scenario.index[5]]
+    assert np.max(np.hypot(leader[:, 0] - 9.0, leader[:, 1])) < 0.5
+    assert np.max(rec.follower_position_errors()[late]) < 0.5
+
+
 # --- the printed summary and metrics.json ------------------------------------------------------
 
 
