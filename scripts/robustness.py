@@ -113,8 +113,13 @@ def stop_check(record: RunRecord) -> dict[str, float]:
     drift = np.hypot(*np.moveaxis(x[w:, :, :2] - x[:-w, :, :2], -1, 0)) / 10.0
     turn = np.abs(np.unwrap(x[:, :, 2], axis=0)[w:] - np.unwrap(x[:, :, 2], axis=0)[:-w]) / 10.0
     err = record.follower_position_errors()[late]
+    lead = record.states[late, row]
     out = {
         "leader_arrived_at_s": t_stop,
+        "leader_max_speed_m_s": float(np.max(np.hypot(lead[:, 3], lead[:, 4])))
+        if lead.size
+        else math.nan,
+        "leader_max_abs_r_rad_s": float(np.max(np.abs(lead[:, 5]))) if lead.size else math.nan,
         "max_speed_m_s": float(np.max(speed)) if x.size else math.nan,
         "max_abs_r_rad_s": float(np.max(np.abs(x[:, :, 5]))) if x.size else math.nan,
         "max_10s_mean_speed_m_s": float(np.max(drift)) if drift.size else math.nan,
@@ -204,16 +209,19 @@ def markdown(results: list[Result], args: argparse.Namespace, wall_s: float) -> 
         f"Stop, robust-stop: from {STOP_SETTLE_S:g} s after the leader reached its last waypoint"
         " (within 0.5 m) to the end",
         "",
-        "| law | leader at its last waypoint (s) | max speed (m/s) | max \\|r\\| (rad/s) "
+        "| law | leader at its last waypoint (s) | leader max speed (m/s) / max \\|r\\| (rad/s) "
+        "| max speed (m/s) | max \\|r\\| (rad/s) "
         "| max 10 s mean speed (m/s) | max 10 s mean \\|r\\| (rad/s) | max slot error (m) "
         "| passed (10 s means / instantaneous) |",
-        "|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         if r.stop_check is not None:
             c = r.stop_check
             lines.append(
-                f"| {r.law.value} | {c['leader_arrived_at_s']:.1f} | {c['max_speed_m_s']:.3f} | "
+                f"| {r.law.value} | {c['leader_arrived_at_s']:.1f} | "
+                f"{c['leader_max_speed_m_s']:.3f} / {c['leader_max_abs_r_rad_s']:.3f} | "
+                f"{c['max_speed_m_s']:.3f} | "
                 f"{c['max_abs_r_rad_s']:.3f} | {c['max_10s_mean_speed_m_s']:.3f} | "
                 f"{c['max_10s_mean_abs_r_rad_s']:.3f} | {c['max_slot_error_m']:.3f} | "
                 f"{c['passed_10s_means']} / {c['passed_instantaneous']} |"
