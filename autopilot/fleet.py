@@ -24,7 +24,7 @@ from numba import njit
 
 from autopilot.formation_controller import FormationController, FormationOutput, FormationState
 from autopilot.gains import FormationGains, LeaderGains
-from autopilot.leader import LeaderAutopilot, LeaderOutput, LeaderState, PathGeometry
+from autopilot.leader import LeaderAutopilot, LeaderOutput, LeaderState, Path, PathGeometry
 from autopilot.los import los_measurement, wrap
 from vehicle_sim.errors import ConfigError
 from vehicle_sim.model import ActuatorLimits, FloatArray
@@ -142,10 +142,52 @@ class FleetControl:
         self.step(x0[rows], x0[leaders, :2], dt_s)
         self.reset()
 
-    def reset(self) -> None:
-        """Back to a clean state: the next step initialises every filter anew."""
+    def reset(self, keep_leader_progress: bool = False) -> None:
+        """Back to a clean state: the next step initialises every filter anew. With
+        `keep_leader_progress` the leaders stay where they were along their paths (their
+        integrators restart): a leader resumed after a stop flies on from there."""
+        progress = [st.path_param for st in self.leader_states]
         self.formation_state = None
         self.leader_states = self._initial_leader_states()
+        if keep_leader_progress:
+            self.leader_states = [
+                replace(st, path_param=a.copy())
+                for st, a in zip(self.leader_states, progress, strict=True)
+            ]
+
+    def set_leader_path(
+        self,
+        leader_row: int,
+        path: Path,
+        start_ne: tuple[float, float],
+        start_heading_rad: float,
+        keep_progress: bool = False,
+    ) -> None:
+        """Leader `leader_row` (its index in `leaders`) flies `path` from the next step,
+        the path starting at start_ne with heading start_heading_rad; from its start
+        (a = 0), or, with `keep_progress` (the same path at another speed), from where it
+        was along it. The integrators and the other leaders are kept."""
+        if not 0 <= leader_row < len(self.leaders):
+            raise IndexError(f"no leader row {leader_row} ({len(self.leaders)} leaders)")
+        old = self.leader_autopilot
+        geometry = old.geometry
+        paths = list(geometry.paths)
+        paths[leader_row] = path
+        p0 = geometry.p0.copy()
+        p0[leader_row] = start_ne
+        chi0 = geometry.chi0.copy()
+        chi0[leader_row] = start_heading_rad
+        self.leader_autopilot = LeaderAutopilot(
+            PathGeometry(paths, p0, chi0), old.gains, old.limits, self.scenario.model
+        )
+        if not keep_progress:
+            st = self.leader_states[leader_row]
+            self.leader_states[leader_row] = replace(st, path_param=np.zeros(1))
+
+    def leader_progress(self, leader_row: int) -> float:
+        """How far leader `leader_row` is along its path (its path parameter a: the arc
+        length on a waypoint path)."""
+        return float(self.leader_states[leader_row].path_param[0])
 
     def set_gains(self, gains: FormationGains) -> None:
         """New gains for every follower, in force from the next step; the controllers'

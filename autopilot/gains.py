@@ -142,3 +142,4 @@ class LeaderGains:
     heading_kp: float = 4.0  # N·m per rad
     heading_kd: float = 6.0  # N·m per rad/s
     heading_ki: float = 0.3  # N·m per rad·s
+    stop_gain_per_s: float = 0.15  # a path that stops: speed ≤ this × the distance left

@@ -7,6 +7,12 @@ Every path starts at the leader's initial position and heading χ0 (so it starts
 its path) and is a curve c(a) in NED, a being the path parameter; the leader tracks
 the closest point by one Gauss-Newton step per control step and steers to
 ψ_ref = χ(a) − atan(e/Δ), e its cross-track error to starboard, Δ the lookahead.
+
+A waypoint path may give each leg its own speed and end with a stop: the speed
+reference is then min(U_leg, g·(distance left)), g = `LeaderGains.stop_gain_per_s`,
+and 0 beyond the last waypoint, so the leader comes to rest there and stays (the
+ground station's missions, guided targets and RTL are such paths, built at run time
+from where the leader is: `autopilot.tasking`).
 """
 
 from __future__ import annotations
@@ -50,10 +56,18 @@ class CirclePath:
 
 @dataclass(frozen=True)
 class WaypointPath:
-    """Polyline from the start position through NED waypoints, then straight on."""
+    """Polyline from the start position through NED waypoints, then straight on (or,
+    with `stop_at_end`, a stop at the last waypoint). `leg_speeds_m_s`, one per leg
+    (the leg ending at waypoint j has speed j), or empty: `speed_m_s` on every leg."""
 
     speed_m_s: float
     waypoints_ne: tuple[tuple[float, float], ...]
+    leg_speeds_m_s: tuple[float, ...] = ()
+    stop_at_end: bool = False
+
+    def __post_init__(self) -> None:
+        if self.leg_speeds_m_s and len(self.leg_speeds_m_s) != len(self.waypoints_ne):
+            raise ValueError("leg_speeds_m_s needs one speed per waypoint")
 
 
 Path = LinePath | SinePath | CirclePath | WaypointPath
@@ -69,11 +83,12 @@ class PathGeometry:
         self.paths = tuple(paths)
         n = len(self.paths)
         self.p0 = np.asarray(p0, dtype=float).reshape(n, 2)
-        chi0 = np.asarray(chi0, dtype=float).reshape(n)
+        self.chi0 = chi0 = np.asarray(chi0, dtype=float).reshape(n)
         self.t0 = np.stack((np.cos(chi0), np.sin(chi0)), axis=1)  # along the initial heading
         self.n0 = np.stack((-np.sin(chi0), np.cos(chi0)), axis=1)  # to starboard
         self.kind = np.zeros(n, dtype=np.int64)
         self.speed = np.array([path.speed_m_s for path in self.paths], dtype=float)
+        self.stop = np.zeros(n, dtype=np.bool_)  # waypoints: come to rest at the last one
         self.shape = np.zeros((n, 2))  # sine: (amplitude, wavelength); circle: (radius, 0)
         # waypoints: the polyline from p0 through the waypoints, padded to the longest one
         segments = max(
@@ -83,6 +98,7 @@ class PathGeometry:
         self.points = np.zeros((n, segments + 1, 2))
         self.seg_dir = np.zeros((n, segments, 2))
         self.cum = np.zeros((n, segments + 1))
+        self.seg_speed = np.repeat(self.speed[:, None], segments, axis=1)  # per leg
         for k, path in enumerate(self.paths):
             if isinstance(path, SinePath):
                 self.kind[k] = _SINE
@@ -100,6 +116,9 @@ class PathGeometry:
                 self.points[k, : w + 1] = pts
                 self.seg_dir[k, :w] = seg / length[:, None]
                 self.cum[k, 1 : w + 1] = np.cumsum(length)
+                if path.leg_speeds_m_s:
+                    self.seg_speed[k, :w] = path.leg_speeds_m_s
+                self.stop[k] = path.stop_at_end
             else:
                 self.kind[k] = _LINE
 
@@ -108,7 +127,9 @@ class LeaderKernel(NamedTuple):
     """The constants of L leaders' autopilots, as the compiled step takes them."""
 
     kind: FloatArray  # (L,) _LINE, _SINE, _CIRCLE or _WAYPOINTS
-    speed: FloatArray  # (L,) path speed U, m/s
+    seg_speed: FloatArray  # (L, W) path speed U of each leg (every column: the path's), m/s
+    seg_feedforward: FloatArray  # (L, W) d11(U)·U of each leg, N
+    stop: FloatArray  # (L,) bool: waypoints that end at rest
     shape: FloatArray  # (L, 2)
     p0: FloatArray  # (L, 2)
     t0: FloatArray  # (L, 2)
@@ -117,7 +138,6 @@ class LeaderKernel(NamedTuple):
     points: FloatArray  # (L, W + 1, 2)
     seg_dir: FloatArray  # (L, W, 2)
     cum: FloatArray  # (L, W + 1)
-    feedforward: FloatArray  # (L,) d11(U)·U, N
     lookahead: float
     surge_kp: float
     surge_ki: float
@@ -127,6 +147,35 @@ class LeaderKernel(NamedTuple):
     tau_u_min: float
     tau_u_max: float
     tau_r_max: float
+    stop_gain: float
+
+
+@njit(cache=True)
+def _segment(k: LeaderKernel, i: int, a: float) -> int:
+    """The leg of leader i's waypoint path at arc length a (0 for the other paths)."""
+    if k.kind[i] != _WAYPOINTS:
+        return 0
+    last = k.segments[i] - 1
+    seg = 0
+    for j in range(1, last + 1):
+        if a >= k.cum[i, j]:
+            seg += 1
+    return min(seg, last)
+
+
+@njit(cache=True)
+def _speed_reference(k: LeaderKernel, i: int, a: float) -> tuple[float, float]:
+    """(U, its feed-forward d11·U) at path parameter a: the leg's, ramped down to 0 at
+    the end of a path that stops."""
+    seg = _segment(k, i, a)
+    speed, ff = k.seg_speed[i, seg], k.seg_feedforward[i, seg]
+    if k.stop[i]:
+        left = k.cum[i, k.segments[i]] - a
+        ramp = max(k.stop_gain * left, 0.0)
+        if ramp < speed:
+            ff = ff * ramp / speed
+            speed = ramp
+    return speed, ff
 
 
 @njit(cache=True)
@@ -155,12 +204,7 @@ def _point_and_tangent(k: LeaderKernel, i: int, a: float) -> tuple[float, float,
             c * t0y + s * n0y,
         )
     if kind == _WAYPOINTS:  # arc-length parameter, linear beyond the last point
-        last = k.segments[i] - 1
-        seg = 0
-        for j in range(1, last + 1):
-            if a >= k.cum[i, j]:
-                seg += 1
-        seg = min(seg, last)
+        seg = _segment(k, i, a)
         dx, dy = k.seg_dir[i, seg, 0], k.seg_dir[i, seg, 1]
         along = a - k.cum[i, seg]
         return k.points[i, seg, 0] + along * dx, k.points[i, seg, 1] + along * dy, dx, dy
@@ -193,8 +237,9 @@ def leader_kernel(
         e = -math.sin(chi) * (position_ne[i, 0] - px) + math.cos(chi) * (position_ne[i, 1] - py)
         ref = chi - math.atan(e / k.lookahead)
         heading_err = wrap(ref - psi[i])
-        speed_err = k.speed[i] - nu[i, 0]
-        c0 = k.feedforward[i] + k.surge_kp * speed_err + k.surge_ki * surge_integral[i]
+        speed, feedforward = _speed_reference(k, i, a)
+        speed_err = speed - nu[i, 0]
+        c0 = feedforward + k.surge_kp * speed_err + k.surge_ki * surge_integral[i]
         c1 = (
             k.heading_kp * heading_err
             - k.heading_kd * nu[i, 2]
@@ -243,13 +288,15 @@ class LeaderAutopilot:
         self.geometry = geometry
         self.gains = gains
         self.limits = limits
-        speed = geometry.speed
-        nu = np.zeros((len(speed), 3))
-        nu[:, 0] = speed
-        d11 = damping(model, nu)[0]
+        speed = geometry.seg_speed
+        nu = np.zeros((speed.size, 3))
+        nu[:, 0] = speed.ravel()
+        d11 = damping(model, nu)[0].reshape(speed.shape)
         self.kernel = LeaderKernel(
             kind=geometry.kind,
-            speed=speed,
+            seg_speed=speed,
+            seg_feedforward=d11 * speed,  # drag at each leg's speed
+            stop=geometry.stop,
             shape=geometry.shape,
             p0=geometry.p0,
             t0=geometry.t0,
@@ -258,7 +305,6 @@ class LeaderAutopilot:
             points=geometry.points,
             seg_dir=geometry.seg_dir,
             cum=geometry.cum,
-            feedforward=d11 * speed,  # drag at the path speed
             lookahead=gains.lookahead_m,
             surge_kp=gains.surge_kp,
             surge_ki=gains.surge_ki,
@@ -268,6 +314,7 @@ class LeaderAutopilot:
             tau_u_min=limits.surge_force_min_n,
             tau_u_max=limits.surge_force_max_n,
             tau_r_max=limits.yaw_moment_max_nm,
+            stop_gain=gains.stop_gain_per_s,
         )
 
     @property

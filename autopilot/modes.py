@@ -1,12 +1,18 @@
 """The autopilot's modes: the custom_mode of its HEARTBEAT.
 
-The numbers are ArduPilot Rover's where a Rover mode means the same thing (a boat
-reports MAV_TYPE_SURFACE_BOAT, for which MAVProxy and QGroundControl use Rover's
-mode names), so a ground station shows HOLD, FOLLOW and AUTO without a plugin:
+The vessel is an ArduPilot Rover boat (HEARTBEAT autopilot ARDUPILOTMEGA, type
+SURFACE_BOAT), so the numbers are ArduPilot Rover's where a Rover mode means the same
+thing: MAVProxy, QGroundControl (its ArduRover plugin) and MAVSDK (its ArduPilot Rover
+table) show them by name and switch them:
 
   HOLD        (4)  zero thrust, the hull drifts to a stop (Rover's HOLD on a boat);
   FORMATION   (6)  a follower with its formation law on (Rover's FOLLOW);
-  LEADER_PATH (10) a formation leader following its path (Rover's AUTO);
+  LEADER_PATH (10) a formation leader flying its mission, or without one the
+                   scenario's path (Rover's AUTO);
+  RTL         (11) a leader going back to its start position (HOME_POSITION), then
+                   stopping there;
+  GUIDED      (15) a leader going to the point a ground station gave, then stopping
+                   there (zero thrust until it has one);
   FAILSAFE    (14) a follower whose leader is lost: zero thrust until the
                    leader's positions return (not in Rover's table; it cannot be
                    commanded, only entered).
@@ -21,7 +27,9 @@ class Mode(enum.IntEnum):
     HOLD = 4
     FORMATION = 6
     LEADER_PATH = 10
+    RTL = 11
     FAILSAFE = 14
+    GUIDED = 15
 
     @classmethod
     def from_name(cls, name: str) -> Mode:
