@@ -12,8 +12,8 @@ from pathlib import Path
 
 from autopilot.bus import ZENOH_PORT_BASE, BusConfig, FleetBus
 from autopilot.gains import gains_by_name
+from autopilot.geo import GeoOrigin
 from autopilot.link import GCS_ADDRESS, GCS_PORT_BASE, GroundLink, SimulatorLink
-from autopilot.vehicle_interface import GeoOrigin
 from autopilot.vessel import AutopilotConfig, VesselAutopilot
 from vehicle_sim.cli_common import (
     add_scenario_options,

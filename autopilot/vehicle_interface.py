@@ -3,19 +3,30 @@
 Pure encoding and decoding (the socket is `autopilot.link.GroundLink`; the
 autopilot `autopilot.vessel` carries the requests out). What a vessel sends:
 
+The vessel is an ArduPilot Rover boat to its ground stations (see `autopilot.modes`).
+What it sends:
+
 - HEARTBEAT (1 Hz and on every mode change): MAV_TYPE_SURFACE_BOAT,
-  MAV_AUTOPILOT_GENERIC, base_mode CUSTOM_MODE_ENABLED | SAFETY_ARMED when armed,
-  custom_mode from `autopilot.modes`, system_status STANDBY (disarmed), ACTIVE
-  (armed) or CRITICAL (FAILSAFE);
-- SYS_STATUS (1 Hz); ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT and, for a
-  follower, NAMED_VALUE_FLOAT rho_err (ρ − ρ_d, m), lam_err (λ − λ_d, rad), nn_u,
-  nn_r (the NN outputs Ŵᵀσ of (38)), varrho_0, varrho_1 (ϱ̂ of (20)) at 10 Hz;
+  MAV_AUTOPILOT_ARDUPILOTMEGA, base_mode CUSTOM_MODE_ENABLED | SAFETY_ARMED when
+  armed, custom_mode from `autopilot.modes`, system_status STANDBY (disarmed),
+  ACTIVE (armed) or CRITICAL (FAILSAFE);
+- the streams of `STREAMS` at their default periods, each changeable with
+  SET_MESSAGE_INTERVAL and sent once on REQUEST_MESSAGE: SYS_STATUS, SYSTEM_TIME,
+  MISSION_CURRENT (1 Hz), GPS_RAW_INT (a 3-D fix from the simulator's truth),
+  ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT (10 Hz), HOME_POSITION (the
+  start position; off until asked for, as ArduPilot); for a follower
+  NAMED_VALUE_FLOAT rho_err (ρ − ρ_d, m), lam_err (λ − λ_d, rad), nn_u, nn_r (the NN
+  outputs Ŵᵀσ of (38)), varrho_0, varrho_1 (ϱ̂ of (20)) with the 10 Hz telemetry;
   time_boot_ms is the *simulated* time of the last state;
-- STATUSTEXT for events; COMMAND_ACK; PARAM_VALUE.
+- AUTOPILOT_VERSION on request; STATUSTEXT for events; COMMAND_ACK; PARAM_VALUE;
+  the mission protocol's messages (`autopilot.mission`).
 
 What it answers (messages addressed to its system id, or to 0 = everyone; others
-are not for it and are ignored, counted): COMMAND_LONG ARM_DISARM (400) and
-DO_SET_MODE (176), SET_MODE, PARAM_REQUEST_LIST, PARAM_REQUEST_READ, PARAM_SET.
+are not for it and are ignored, counted): every COMMAND_LONG and COMMAND_INT (with
+COMMAND_ACK: the commands of `_decode_command`, UNSUPPORTED for any other), SET_MODE,
+PARAM_REQUEST_LIST, PARAM_REQUEST_READ, PARAM_SET, the MISSION_* messages,
+SET_POSITION_TARGET_GLOBAL_INT and _LOCAL_NED (no acknowledgement exists: a refusal
+is a STATUSTEXT), TIMESYNC, PING and SYSTEM_TIME.
 """
 
 from __future__ import annotations
@@ -23,8 +34,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from pymavlink import mavextra
-
+from autopilot.geo import GeoOrigin
+from autopilot.mission import MISSION_MESSAGES, check_position, speed_setting
 from autopilot.modes import Mode
 from autopilot.params import ParamTable, VesselSettings
 from vehicle_sim.model import FloatArray
@@ -38,18 +49,6 @@ _SENSORS = (
     | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
     | mavlink.MAV_SYS_STATUS_GEOFENCE
 )
-
-
-@dataclass(frozen=True)
-class GeoOrigin:
-    """Latitude/longitude of the local frame's origin (north = x, east = y)."""
-
-    latitude_deg: float = 63.4400  # Trondheimsfjorden
-    longitude_deg: float = 10.4000
-
-    def __post_init__(self) -> None:
-        if not (-90 <= self.latitude_deg <= 90 and -180 <= self.longitude_deg <= 180):
-            raise ValueError("origin latitude must be in [-90, 90] and longitude in [-180, 180]")
 
 
 @dataclass(frozen=True)
@@ -97,11 +96,14 @@ class ParamSetRequest:
 
 @dataclass(frozen=True)
 class Refusal:
-    """A request for this vessel that is refused at once: acknowledge with `result`."""
+    """A request for this vessel that is refused at once: answered with `result` in a
+    COMMAND_ACK for `command` (reply "command"), a MISSION_ACK ("mission") or, for a
+    message that has no acknowledgement, a STATUSTEXT ("none")."""
 
     command: int
     result: int
     reason: str
+    reply: str = "command"
 
 
 @dataclass(frozen=True)
@@ -111,19 +113,97 @@ class NotForUs:
     reason: str
 
 
+@dataclass(frozen=True)
+class SpeedRequest:
+    speed: float  # checked by `mission.speed_setting`: m/s, NO_CHANGE or DEFAULT_SPEED
+    command: int
+
+
+@dataclass(frozen=True)
+class GotoRequest:
+    """Go to a point and stop there (GUIDED): (north, east) in the local frame, or an
+    offset from where the vessel is, NED (`offset`) or forward/starboard (`body`).
+    Acknowledged with COMMAND_ACK (`command`), MISSION_ACK (`mission_ack`) or not at all."""
+
+    north_m: float
+    east_m: float
+    offset: str = ""  # "", "ned" or "body"
+    command: int | None = None
+    mission_ack: bool = False
+
+
+@dataclass(frozen=True)
+class MessageRequest:
+    """Send message `message_id` once (REQUEST_MESSAGE and the older commands)."""
+
+    message_id: int
+    command: int
+
+
+@dataclass(frozen=True)
+class IntervalRequest:
+    message_id: int
+    interval_us: float  # −1 off, 0 the default period
+    command: int
+
+
+@dataclass(frozen=True)
+class SetCurrentRequest:
+    seq: int
+    command: int
+
+
+@dataclass(frozen=True)
+class MissionRequest:
+    """A mission-protocol message (`autopilot.mission.MissionProtocol` answers it)."""
+
+    message: mavlink.MAVLink_message
+
+
+@dataclass(frozen=True)
+class TimeRequest:
+    """TIMESYNC, PING or SYSTEM_TIME from a ground station: answered in kind."""
+
+    message: mavlink.MAVLink_message
+
+
 Request = (
     ArmRequest
     | ModeRequest
     | ParamListRequest
     | ParamReadRequest
     | ParamSetRequest
+    | SpeedRequest
+    | GotoRequest
+    | MessageRequest
+    | IntervalRequest
+    | SetCurrentRequest
+    | MissionRequest
+    | TimeRequest
     | Refusal
     | NotForUs
 )
 
 # Messages a ground station sends that need no answer (its heartbeat is the GCS
-# link's liveness; the others are stream requests this vessel does not implement).
-_QUIET = {"HEARTBEAT", "REQUEST_DATA_STREAM", "SYSTEM_TIME", "TIMESYNC", "PING"}
+# link's liveness; REQUEST_DATA_STREAM is the deprecated stream request:
+# SET_MESSAGE_INTERVAL is the one honoured).
+_QUIET = {"HEARTBEAT", "REQUEST_DATA_STREAM"}
+_GLOBAL_FRAMES = {
+    mavlink.MAV_FRAME_GLOBAL,
+    mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+    mavlink.MAV_FRAME_GLOBAL_INT,
+    mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+    mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT,
+    mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
+}
+_LOCAL_FRAMES = {
+    mavlink.MAV_FRAME_LOCAL_NED: "",
+    mavlink.MAV_FRAME_LOCAL_OFFSET_NED: "ned",
+    mavlink.MAV_FRAME_BODY_NED: "body",
+    mavlink.MAV_FRAME_BODY_OFFSET_NED: "body",
+}
+_XY_IGNORED = 0b11  # POSITION_TARGET_TYPEMASK X_IGNORE | Y_IGNORE
+MIN_INTERVAL_S = 0.02  # SET_MESSAGE_INTERVAL: at most 50 Hz
 
 
 def _param_id(raw: str | bytes) -> str:
@@ -131,19 +211,39 @@ def _param_id(raw: str | bytes) -> str:
     return text.split("\x00", 1)[0]
 
 
-def decode_request(msg: mavlink.MAVLink_message, system_id: int, component_id: int) -> Request:
+def decode_request(
+    msg: mavlink.MAVLink_message, system_id: int, component_id: int, origin: GeoOrigin
+) -> Request:
     """What a ground-station message asks of this vessel."""
     kind = msg.get_type()
     if kind in _QUIET:
         return NotForUs(f"{kind} (no answer needed)")
+    if kind in ("TIMESYNC", "SYSTEM_TIME"):
+        if kind == "TIMESYNC" and msg.tc1 != 0:
+            return NotForUs("TIMESYNC answer (no request of ours)")
+        return TimeRequest(msg)
     target_system = getattr(msg, "target_system", None)
     if target_system is None:
         return NotForUs(f"unexpected message type {kind}")
     target_component = getattr(msg, "target_component", 0)
     if target_system not in (0, system_id) or target_component not in (0, component_id):
         return NotForUs(f"{kind} for another target")
-    if kind == "COMMAND_LONG":
-        return _decode_command(msg)
+    if kind == "PING":
+        return TimeRequest(msg) if target_system == 0 else NotForUs("PING answer")
+    if kind in ("COMMAND_LONG", "COMMAND_INT"):
+        return _decode_command(msg, origin)
+    if kind in ("MISSION_ITEM", "MISSION_ITEM_INT") and msg.current == 2:
+        return _decode_guided_item(msg, origin)  # ArduPilot's GUIDED target
+    if kind in MISSION_MESSAGES:
+        return MissionRequest(msg)
+    if kind == "SET_POSITION_TARGET_GLOBAL_INT":
+        if msg.coordinate_frame not in _GLOBAL_FRAMES or msg.type_mask & _XY_IGNORED:
+            return Refusal(0, 0, "position target without a global position", "none")
+        return _goto_latlon(msg.lat_int / 1e7, msg.lon_int / 1e7, origin, None)
+    if kind == "SET_POSITION_TARGET_LOCAL_NED":
+        if msg.coordinate_frame not in _LOCAL_FRAMES or msg.type_mask & _XY_IGNORED:
+            return Refusal(0, 0, "position target without a local position", "none")
+        return _goto_local(msg.x, msg.y, _LOCAL_FRAMES[msg.coordinate_frame])
     if kind == "SET_MODE":
         if not msg.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return Refusal(mavlink.MAVLINK_MSG_ID_SET_MODE, mavlink.MAV_RESULT_DENIED, "no mode")
@@ -157,8 +257,38 @@ def decode_request(msg: mavlink.MAVLink_message, system_id: int, component_id: i
     return NotForUs(f"unexpected message type {kind}")
 
 
-def _decode_command(msg: mavlink.MAVLink_command_long_message) -> Request:
+def _goto_latlon(
+    lat: float, lon: float, origin: GeoOrigin, command: int | None, mission_ack: bool = False
+) -> GotoRequest | Refusal:
+    if why := check_position(origin, lat, lon):
+        if mission_ack:
+            return Refusal(0, mavlink.MAV_MISSION_INVALID_PARAM5_X, f"guided: {why}", "mission")
+        reply = "none" if command is None else "command"
+        return Refusal(command or 0, mavlink.MAV_RESULT_DENIED, f"guided: {why}", reply)
+    north, east = origin.to_ne(lat, lon)
+    return GotoRequest(north, east, command=command, mission_ack=mission_ack)
+
+
+def _goto_local(north: float, east: float, offset: str) -> GotoRequest | Refusal:
+    limit = 10_000.0  # MAX_RANGE_M of autopilot.mission
+    if not (math.isfinite(north) and math.isfinite(east) and math.hypot(north, east) <= limit):
+        return Refusal(0, 0, f"local position target ({north}, {east}) out of range", "none")
+    return GotoRequest(north, east, offset=offset)
+
+
+def _decode_guided_item(msg: mavlink.MAVLink_message, origin: GeoOrigin) -> Request:
+    """A MISSION_ITEM(_INT) with current = 2: ArduPilot's GUIDED target (MAVProxy's
+    `guided LAT LON ALT`), acknowledged with MISSION_ACK."""
+    if msg.frame not in _GLOBAL_FRAMES:
+        return Refusal(0, mavlink.MAV_MISSION_UNSUPPORTED_FRAME, "guided item frame", "mission")
+    scale = 1e7 if msg.get_type() == "MISSION_ITEM_INT" else 1.0
+    return _goto_latlon(msg.x / scale, msg.y / scale, origin, None, mission_ack=True)
+
+
+def _decode_command(msg: mavlink.MAVLink_message, origin: GeoOrigin) -> Request:
+    """COMMAND_LONG and COMMAND_INT (x, y: degE7 in a global frame)."""
     cmd = msg.command
+    is_int = msg.get_type() == "COMMAND_INT"
     if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
         if msg.param1 not in (0.0, 1.0):  # also refuses NaN
             return Refusal(cmd, mavlink.MAV_RESULT_DENIED, f"arm param1 {msg.param1} not 0 or 1")
@@ -169,11 +299,102 @@ def _decode_command(msg: mavlink.MAVLink_command_long_message) -> Request:
             return Refusal(cmd, mavlink.MAV_RESULT_DENIED, "mode is not a number")
         if not int(base) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return Refusal(cmd, mavlink.MAV_RESULT_DENIED, "only custom modes are supported")
+        if msg.param3 == msg.param3 and msg.param3 != 0:  # a PX4 sub mode: not ours
+            return Refusal(cmd, mavlink.MAV_RESULT_DENIED, f"custom sub mode {msg.param3}")
         return ModeRequest(int(custom), cmd)
+    if cmd == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+        return ModeRequest(Mode.RTL, cmd)
+    if cmd == mavlink.MAV_CMD_MISSION_START:
+        return ModeRequest(Mode.LEADER_PATH, cmd)
+    if cmd == mavlink.MAV_CMD_DO_CHANGE_SPEED:
+        try:
+            return SpeedRequest(speed_setting(msg.param2), cmd)
+        except ValueError as exc:
+            return Refusal(cmd, mavlink.MAV_RESULT_DENIED, str(exc))
+    if cmd == mavlink.MAV_CMD_DO_REPOSITION:
+        if is_int:
+            if msg.frame not in _GLOBAL_FRAMES:
+                return Refusal(cmd, mavlink.MAV_RESULT_DENIED, f"reposition frame {msg.frame}")
+            return _goto_latlon(msg.x / 1e7, msg.y / 1e7, origin, cmd)
+        return _goto_latlon(msg.param5, msg.param6, origin, cmd)
+    if cmd == mavlink.MAV_CMD_DO_SET_MISSION_CURRENT:
+        if not (math.isfinite(msg.param1) and msg.param1 == round(msg.param1)):
+            return Refusal(cmd, mavlink.MAV_RESULT_DENIED, "mission item is not a number")
+        return SetCurrentRequest(int(msg.param1), cmd)
+    if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
+        if not (math.isfinite(msg.param1) and 0 <= msg.param1 < 2**24):
+            return Refusal(cmd, mavlink.MAV_RESULT_DENIED, "message id is not a number")
+        return MessageRequest(int(msg.param1), cmd)
+    if cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+        return MessageRequest(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, cmd)
+    if cmd == mavlink.MAV_CMD_GET_HOME_POSITION:
+        return MessageRequest(mavlink.MAVLINK_MSG_ID_HOME_POSITION, cmd)
+    if cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+        interval = msg.param2
+        if not (math.isfinite(msg.param1) and math.isfinite(interval) and interval >= -1):
+            return Refusal(cmd, mavlink.MAV_RESULT_DENIED, "message interval is not a number")
+        return IntervalRequest(int(msg.param1), interval, cmd)
     return Refusal(cmd, mavlink.MAV_RESULT_UNSUPPORTED, f"command {cmd} is not supported")
 
 
 # --- messages a vessel sends ---------------------------------------------------------------
+
+
+# The streams: message id -> default period (wall s; None: off until asked for).
+STREAMS: dict[int, float | None] = {
+    mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+    mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
+    mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
+    mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: 0.1,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE: 0.1,
+    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 0.1,
+    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 0.1,
+    mavlink.MAVLINK_MSG_ID_HOME_POSITION: None,
+}
+# What REQUEST_MESSAGE can ask for: the streams, and these once
+ONE_SHOT = {mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, mavlink.MAVLINK_MSG_ID_HEARTBEAT}
+# Honest AUTOPILOT_VERSION capabilities: what this vessel implements
+CAPABILITIES = (
+    mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+)
+FLIGHT_SW_VERSION = (0 << 24) | (1 << 16) | (0 << 8) | mavlink.FIRMWARE_VERSION_TYPE_DEV  # 0.1.0
+
+
+class StreamSchedule:
+    """When each stream is due (pure: the caller gives the time)."""
+
+    def __init__(self, telemetry_period_s: float) -> None:
+        self.periods = {k: (telemetry_period_s if v == 0.1 else v) for k, v in STREAMS.items()}
+        self._defaults = dict(self.periods)
+        self._last: dict[int, float] = {}
+
+    def set_interval(self, message_id: int, interval_us: float) -> bool:
+        """SET_MESSAGE_INTERVAL: −1 off, 0 the default, else µs (at least MIN_INTERVAL_S);
+        False if the message is not a stream of this vessel."""
+        if message_id not in self.periods:
+            return False
+        if interval_us < 0:
+            self.periods[message_id] = None
+        elif interval_us == 0:
+            self.periods[message_id] = self._defaults[message_id]
+        else:
+            self.periods[message_id] = max(interval_us / 1e6, MIN_INTERVAL_S)
+        return True
+
+    def due(self, now_s: float) -> set[int]:
+        """The streams due now (each counted as sent)."""
+        out = set()
+        for k, period in self.periods.items():
+            if period is not None and now_s - self._last.get(k, -math.inf) >= period:
+                self._last[k] = now_s
+                out.add(k)
+        return out
 
 
 def _int16(x: float) -> int:
@@ -219,20 +440,63 @@ class VehicleInterface:
         )
         return msg.pack(self.codec)
 
-    def telemetry(self, t: Telemetry) -> list[bytes]:
-        """ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT (+ the follower's values)."""
+    def autopilot_version(self) -> bytes:
+        c = self.codec
+        return c.autopilot_version_encode(
+            CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, c.srcSystem
+        ).pack(c)
+
+    def home_position(self, home_ne: tuple[float, float], time_usec: int) -> bytes:
+        lat, lon = self.origin.to_latlon(*home_ne)
+        c = self.codec
+        return c.home_position_encode(
+            round(lat * 1e7),
+            round(lon * 1e7),
+            0,
+            *home_ne,
+            0.0,
+            [1.0, 0.0, 0.0, 0.0],
+            0.0,
+            0.0,
+            0.0,
+            time_usec,
+        ).pack(c)
+
+    def system_time(self, time_usec: int, unix_usec: int) -> bytes:
+        return self.codec.system_time_encode(unix_usec, time_usec // 1000 % 2**32).pack(self.codec)
+
+    def timesync(self, tc1_ns: int, ts1: int) -> bytes:
+        return self.codec.timesync_encode(tc1_ns, ts1).pack(self.codec)
+
+    def ping(self, request: mavlink.MAVLink_message) -> bytes:
+        c = self.codec
+        return c.ping_encode(
+            request.time_usec, request.seq, request.get_srcSystem(), request.get_srcComponent()
+        ).pack(c)
+
+    def pack(self, message: mavlink.MAVLink_message) -> bytes:
+        """A message built elsewhere (the mission protocol's), from this vessel."""
+        return message.pack(self.codec)
+
+    def telemetry(self, t: Telemetry) -> dict[int, list[bytes]]:
+        """ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT, GPS_RAW_INT and the
+        follower's NAMED_VALUE_FLOATs, by message id."""
         c = self.codec
         ms = t.time_usec // 1000 % 2**32
         x, y, psi, u, v, r = (float(a) for a in t.state)
         yaw = math.atan2(math.sin(psi), math.cos(psi))
         vn = u * math.cos(psi) - v * math.sin(psi)  # ṗ = R(ψ)ν of (1), NED
         ve = u * math.sin(psi) + v * math.cos(psi)
-        lat, lon = mavextra.gps_offset(self.origin.latitude_deg, self.origin.longitude_deg, y, x)
+        lat, lon = self.origin.to_latlon(x, y)
         heading_cdeg = round(math.degrees(yaw) * 100) % 36000
-        out = [
-            c.attitude_encode(ms, 0.0, 0.0, yaw, 0.0, 0.0, r).pack(c),
-            c.local_position_ned_encode(ms, x, y, 0.0, vn, ve, 0.0).pack(c),
-            c.global_position_int_encode(
+        speed = math.hypot(vn, ve)
+        cog = round(math.degrees(math.atan2(ve, vn)) * 100) % 36000 if speed > 0.01 else 65535
+        messages = {
+            mavlink.MAVLINK_MSG_ID_ATTITUDE: c.attitude_encode(ms, 0.0, 0.0, yaw, 0.0, 0.0, r),
+            mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: c.local_position_ned_encode(
+                ms, x, y, 0.0, vn, ve, 0.0
+            ),
+            mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: c.global_position_int_encode(
                 ms,
                 round(lat * 1e7),
                 round(lon * 1e7),
@@ -242,8 +506,21 @@ class VehicleInterface:
                 _int16(ve * 100),
                 0,
                 heading_cdeg,
-            ).pack(c),
-        ]
+            ),
+            mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: c.gps_raw_int_encode(
+                t.time_usec,
+                mavlink.GPS_FIX_TYPE_3D_FIX,
+                round(lat * 1e7),
+                round(lon * 1e7),
+                0,
+                100,  # HDOP 1.0
+                100,
+                min(round(speed * 100), 65534),
+                cog,
+                12,  # satellites: simulated
+            ),
+        }
+        out = {k: [m.pack(c)] for k, m in messages.items()}
         named: list[tuple[bytes, float]] = []
         if t.formation_error is not None:
             named += [(b"rho_err", t.formation_error[0]), (b"lam_err", t.formation_error[1])]
@@ -251,7 +528,9 @@ class VehicleInterface:
             named += [(b"nn_u", t.nn_output[0]), (b"nn_r", t.nn_output[1])]
         if t.varrho_hat is not None:
             named += [(b"varrho_0", t.varrho_hat[0]), (b"varrho_1", t.varrho_hat[1])]
-        for name, value in named:
-            if math.isfinite(value):
-                out.append(c.named_value_float_encode(ms, name, float(value)).pack(c))
+        out[mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT] = [
+            c.named_value_float_encode(ms, name, float(value)).pack(c)
+            for name, value in named
+            if math.isfinite(value)
+        ]
         return out

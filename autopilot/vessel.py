@@ -18,11 +18,18 @@ A state repeated by the simulator (its controls were lost) is answered with the
 controls already computed; an older state arriving late (reordered) is ignored.
 Ground station silent for GCS_FS_TIMEOUT after it was heard: GCS_FS_ACTION
 (0 continue, 1 HOLD).
+
+A leader also takes GUIDED and RTL, and flies in LEADER_PATH (Rover's AUTO) the
+mission a ground station uploaded (`autopilot.mission`); what it flies in each mode is
+decided in one place, `_retask`, by `autopilot.tasking`, whose path is handed to the
+leader's controller (`FleetControl.set_leader_path`). A leader resumed after HOLD
+flies on from where it is along its path or mission.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections import deque
 from collections.abc import Callable
@@ -34,18 +41,30 @@ import numpy as np
 from autopilot.bus import LeaderSample
 from autopilot.fleet import FleetControl, FleetStep
 from autopilot.gains import FormationGains
+from autopilot.geo import GeoOrigin
+from autopilot.mission import MissionProtocol, MissionResult, Partner
 from autopilot.modes import Mode
 from autopilot.params import GCS_FS_HOLD, ParamTable, VesselSettings
+from autopilot.tasking import LeaderTasking, Reached
 from autopilot.vehicle_interface import (
+    ONE_SHOT,
+    STREAMS,
     ArmRequest,
-    GeoOrigin,
+    GotoRequest,
+    IntervalRequest,
+    MessageRequest,
+    MissionRequest,
     ModeRequest,
     NotForUs,
     ParamListRequest,
     ParamReadRequest,
     ParamSetRequest,
     Refusal,
+    SetCurrentRequest,
+    SpeedRequest,
+    StreamSchedule,
     Telemetry,
+    TimeRequest,
     VehicleInterface,
     decode_request,
 )
@@ -53,7 +72,9 @@ from vehicle_sim.scenario import Scenario
 from vehicle_sim.sitl_protocol import ActuatorFrame, LinkStats, StateFrame, mavlink
 
 log = logging.getLogger("asv-autopilot")
-ACTIVE_MODES = (Mode.FORMATION, Mode.LEADER_PATH)
+ACTIVE_MODES = (Mode.FORMATION, Mode.LEADER_PATH, Mode.GUIDED, Mode.RTL)
+LEADER_MODES = (Mode.HOLD, Mode.LEADER_PATH, Mode.GUIDED, Mode.RTL)  # what a leader takes
+TASKED_MODES = (Mode.LEADER_PATH, Mode.GUIDED, Mode.RTL)  # modes with a leader task
 STALE_WINDOW_US = 1_000_000  # states at most this much older than the last: late, not a restart
 GROUND_SERVICE_S = 0.005  # wall s between services of the ground link, heartbeats, telemetry
 
@@ -133,6 +154,15 @@ class VesselAutopilot:
         self.armed = config.armed_at_start
         self.natural_mode = Mode.FORMATION if self.spec.is_follower else Mode.LEADER_PATH
         self.mode = self.natural_mode
+        self.home_ne = (self.spec.north_m, self.spec.east_m)
+        self.mission = MissionProtocol(config.origin, takes_missions=not self.spec.is_follower)
+        self.tasking = (
+            None
+            if self.spec.path is None
+            else LeaderTasking(self.spec.path, self.home_ne, self.spec.yaw_rad, config.origin)
+        )
+        self._has_task = True  # the leader has something to fly in its mode
+        self.streams = StreamSchedule(config.telemetry_period_s)
         self.last_time_usec: int | None = None
         self.reset_counter: int | None = None
         self.last_state: np.ndarray | None = None
@@ -166,8 +196,59 @@ class VesselAutopilot:
             log.warning("vessel %d: %s -> %s (%s)", self.spec.id, self.mode.name, mode.name, why)
             self.mode = mode
             self._say(f"{mode.name}: {why}")
+            self._retask()
             self._last_heartbeat = 0.0
             self.heartbeat_due()
+
+    def _retask(self) -> None:
+        """The one place that decides what the leader flies: its mode's task
+        (`autopilot.tasking`) from where it is, handed to its controller."""
+        if self.tasking is None or self.mode not in TASKED_MODES:
+            return
+        if self.last_state is not None:
+            position = (float(self.last_state[0]), float(self.last_state[1]))
+            heading = float(self.last_state[2])
+        else:
+            position, heading = self.home_ne, self.spec.yaw_rad
+        plan = self.tasking.make_plan(
+            self.mode, self.mission.items, self.mission.current, position, heading
+        )
+        self._has_task = plan is not None
+        if plan is not None:
+            self.fleet.set_leader_path(
+                0, plan.path, plan.start_ne, plan.start_heading_rad, plan.keep_progress
+            )
+
+    def _progress(self, position: tuple[float, float]) -> None:
+        """Waypoints reached by the leader at this step: MISSION_ITEM_REACHED, the next
+        item current, the end of its task announced."""
+        assert self.tasking is not None
+        reached = self.tasking.progress(position, self.fleet.leader_progress(0), self.mission.items)
+        for r in reached:
+            self._reached(r)
+
+    def _reached(self, r: Reached) -> None:
+        assert self.tasking is not None
+        if r.seq is not None:
+            log.warning("vessel %d: mission item %d reached", self.spec.id, r.seq)
+            if self.ground is not None and self.interface is not None:
+                c = self.ground.codec
+                self.ground.send(c.mission_item_reached_encode(r.seq).pack(c))
+            nxt = self.tasking.next_seq
+            if nxt is not None:
+                self.mission.set_current(nxt)
+            self._send_mission_current()
+        if r.done:
+            what = {Mode.LEADER_PATH: "mission complete", Mode.RTL: "home reached"}
+            self._say(f"{what.get(self.mode, 'target reached')}: stopped there")
+
+    def _send_mission_current(self) -> None:
+        if self.ground is not None and self.interface is not None:
+            self.ground.send(self.interface.pack(self._mission_current()))
+
+    def _mission_current(self) -> mavlink.MAVLink_message:
+        done = self.tasking is not None and self.tasking.done and self.mode == Mode.LEADER_PATH
+        return self.mission.current_message(done)
 
     def _set_armed(self, armed: bool) -> None:
         if armed != self.armed:
@@ -177,9 +258,9 @@ class VesselAutopilot:
             self._last_heartbeat = 0.0
             self.heartbeat_due()
 
-    def _reset(self, why: str) -> None:
+    def _reset(self, why: str, keep_leader_progress: bool = False) -> None:
         log.warning("vessel %d: controller reset (%s)", self.spec.id, why)
-        self.fleet.reset()
+        self.fleet.reset(keep_leader_progress)
         self.bus.forget_leader_history()
         self.resets += 1
 
@@ -189,7 +270,6 @@ class VesselAutopilot:
             self.link.send_heartbeat(self.armed, int(self.mode))
             if self.ground is not None and self.interface is not None:
                 self.ground.send(self.interface.heartbeat(self.mode, self.armed))
-                self.ground.send(self.interface.sys_status())
             self._last_heartbeat = now
 
     # --- the ground station ---------------------------------------------------------------
@@ -201,7 +281,9 @@ class VesselAutopilot:
             log.warning("vessel %d: refused %s (logged once)", self.spec.id, reason)
 
     def _mode_allowed(self, mode: int) -> bool:
-        return mode in (Mode.HOLD, self.natural_mode)
+        if self.spec.is_follower:
+            return mode in (Mode.HOLD, Mode.FORMATION)
+        return mode in LEADER_MODES
 
     def _handle(self, msg: mavlink.MAVLink_message, addr: tuple[str, int]) -> None:
         assert self.ground is not None and self.interface is not None
@@ -210,14 +292,36 @@ class VesselAutopilot:
             if self._gcs_lost:
                 self._gcs_lost = False
                 self._say("ground station regained", mavlink.MAV_SEVERITY_INFO)
-        request = decode_request(msg, self.spec.id, self.ground.codec.srcComponent)
+        request = decode_request(
+            msg, self.spec.id, self.ground.codec.srcComponent, self.config.origin
+        )
         reply = self.interface
         if isinstance(request, NotForUs):
             if self.ground.stats.reject(request.reason):
                 log.info("vessel %d: ignoring %s (logged once)", self.spec.id, request.reason)
         elif isinstance(request, Refusal):
-            self._refuse(request.reason)
-            self.ground.send_to(reply.command_ack(request.command, request.result), addr)
+            self._refuse_request(request, msg, addr)
+        elif isinstance(request, MissionRequest):
+            self._mission(request.message, addr)
+        elif isinstance(request, GotoRequest | SpeedRequest | SetCurrentRequest):
+            self._task_request(request, msg, addr)
+        elif isinstance(request, MessageRequest):
+            data = self._message(request.message_id)
+            result = mavlink.MAV_RESULT_DENIED if data is None else mavlink.MAV_RESULT_ACCEPTED
+            if data is None:
+                self._refuse(f"request of message {request.message_id}")
+            self.ground.send_to(reply.command_ack(request.command, result), addr)
+            if data is not None:
+                self.ground.send_to(data, addr)
+        elif isinstance(request, IntervalRequest):
+            if self.streams.set_interval(request.message_id, request.interval_us):
+                result = mavlink.MAV_RESULT_ACCEPTED
+            else:
+                self._refuse(f"interval of message {request.message_id} (not a stream)")
+                result = mavlink.MAV_RESULT_DENIED
+            self.ground.send_to(reply.command_ack(request.command, result), addr)
+        elif isinstance(request, TimeRequest):
+            self.ground.send_to(self._time_answer(request.message), addr)
         elif isinstance(request, ArmRequest):
             self._set_armed(request.arm)
             self.ground.send_to(
@@ -241,6 +345,134 @@ class VesselAutopilot:
                 self.ground.send_to(reply.param_value(self.settings, index), addr)
         elif isinstance(request, ParamSetRequest):
             self._set_param(request, addr)
+
+    def _refuse_request(
+        self, request: Refusal, msg: mavlink.MAVLink_message, addr: tuple[str, int]
+    ) -> None:
+        """Answered as the request's kind is: COMMAND_ACK, MISSION_ACK or a STATUSTEXT."""
+        assert self.ground is not None and self.interface is not None
+        self._refuse(request.reason)
+        if request.reply == "command":
+            data = self.interface.command_ack(request.command, request.result)
+        elif request.reply == "mission":
+            c = self.ground.codec
+            target = (msg.get_srcSystem(), msg.get_srcComponent())
+            data = c.mission_ack_encode(*target, request.result).pack(c)
+        else:
+            data = self.interface.statustext(f"refused: {request.reason}")
+        self.ground.send_to(data, addr)
+
+    def _mission(self, msg: mavlink.MAVLink_message, addr: tuple[str, int]) -> None:
+        partner = Partner(msg.get_srcSystem(), msg.get_srcComponent(), addr)
+        self._mission_result(self.mission.handle(msg, partner, time.monotonic()))
+
+    def _mission_result(self, result: MissionResult) -> None:
+        assert self.ground is not None and self.interface is not None
+        for out in result.out:
+            self.ground.send_to(self.interface.pack(out.message), out.address)
+        if result.refused:
+            self._refuse(result.refused)
+        if result.mission_changed:
+            self._say(f"mission of {len(self.mission.items)} items", mavlink.MAV_SEVERITY_INFO)
+        if (result.mission_changed or result.current_changed) and self.mode == Mode.LEADER_PATH:
+            self._retask()
+            self._send_mission_current()
+
+    def _task_request(
+        self,
+        request: GotoRequest | SpeedRequest | SetCurrentRequest,
+        msg: mavlink.MAVLink_message,
+        addr: tuple[str, int],
+    ) -> None:
+        """A guided target, a speed, a current mission item: for a leader only."""
+        assert self.ground is not None and self.interface is not None
+        why = ""
+        if self.tasking is None:
+            why = f"{type(request).__name__} for a follower (it keeps its formation)"
+        elif isinstance(request, GotoRequest):
+            if request.command is None and self.mode != Mode.GUIDED:
+                why = "guided target outside GUIDED"  # ArduPilot's rule; DO_REPOSITION switches
+            else:
+                self.tasking.guided = self._resolve(request)
+                if self.mode == Mode.GUIDED:
+                    self._retask()
+                else:
+                    self._set_mode(Mode.GUIDED, "reposition commanded by the ground station")
+                north, east = self.tasking.guided
+                self._say(f"guided to N {north:.1f} E {east:.1f} m", mavlink.MAV_SEVERITY_INFO)
+        elif isinstance(request, SpeedRequest):
+            self.tasking.change_speed(request.speed)
+            self._retask()
+            self._say(f"speed {self.tasking.speed:.2f} m/s", mavlink.MAV_SEVERITY_INFO)
+        elif self.mission.set_current(request.seq):
+            if self.mode == Mode.LEADER_PATH:
+                self._retask()
+            self._send_mission_current()
+        else:
+            why = f"no mission item {request.seq} to make current"
+        command = getattr(request, "command", None)
+        mission_ack = isinstance(request, GotoRequest) and request.mission_ack
+        if why:
+            kind = "mission" if mission_ack else "none" if command is None else "command"
+            result = mavlink.MAV_MISSION_DENIED if mission_ack else mavlink.MAV_RESULT_DENIED
+            self._refuse_request(Refusal(command or 0, result, why, kind), msg, addr)
+        elif mission_ack:
+            c = self.ground.codec
+            target = (msg.get_srcSystem(), msg.get_srcComponent())
+            self.ground.send_to(
+                c.mission_ack_encode(*target, mavlink.MAV_MISSION_ACCEPTED).pack(c), addr
+            )
+        elif command is not None:
+            self.ground.send_to(
+                self.interface.command_ack(command, mavlink.MAV_RESULT_ACCEPTED), addr
+            )
+
+    def _resolve(self, request: GotoRequest) -> tuple[float, float]:
+        """The guided target in the local frame (offsets from where the vessel is)."""
+        if not request.offset:
+            return request.north_m, request.east_m
+        x, y, psi = self.last_state[:3] if self.last_state is not None else (*self.home_ne, 0.0)
+        dn, de = request.north_m, request.east_m
+        if request.offset == "body":  # forward, starboard
+            dn, de = (
+                dn * math.cos(psi) - de * math.sin(psi),
+                dn * math.sin(psi) + de * math.cos(psi),
+            )
+        return float(x + dn), float(y + de)
+
+    def _message(self, message_id: int) -> bytes | None:
+        """One message by id, for REQUEST_MESSAGE (None: not one this vessel sends)."""
+        assert self.interface is not None
+        if message_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+            return self.interface.heartbeat(self.mode, self.armed)
+        if message_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            return self.interface.autopilot_version()
+        if message_id not in STREAMS and message_id not in ONE_SHOT:
+            return None
+        return b"".join(self._stream(message_id, self._telemetry()))
+
+    def _stream(self, message_id: int, telemetry: dict[int, list[bytes]] | None) -> list[bytes]:
+        """The packets of stream `message_id` now ([] if it needs a state not yet had)."""
+        assert self.interface is not None
+        t_us = self.last_time_usec or 0
+        if message_id == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
+            return [self.interface.sys_status()]
+        if message_id == mavlink.MAVLINK_MSG_ID_SYSTEM_TIME:
+            return [self.interface.system_time(t_us, time.time_ns() // 1000)]
+        if message_id == mavlink.MAVLINK_MSG_ID_MISSION_CURRENT:
+            return [self.interface.pack(self._mission_current())]
+        if message_id == mavlink.MAVLINK_MSG_ID_HOME_POSITION:
+            return [self.interface.home_position(self.home_ne, t_us)]
+        return (telemetry or {}).get(message_id, [])
+
+    def _time_answer(self, msg: mavlink.MAVLink_message) -> bytes:
+        assert self.interface is not None
+        kind = msg.get_type()
+        if kind == "TIMESYNC":
+            return self.interface.timesync(time.monotonic_ns(), msg.ts1)
+        if kind == "PING":
+            return self.interface.ping(msg)
+        return self.interface.system_time(self.last_time_usec or 0, time.time_ns() // 1000)
 
     def _set_param(self, request: ParamSetRequest, addr: tuple[str, int]) -> None:
         assert self.ground is not None and self.interface is not None
@@ -288,9 +520,24 @@ class VesselAutopilot:
             self.ground.send_to(self.interface.param_value(self.settings, index), addr)
         now = time.monotonic()
         self._ground_failsafe(now)
-        if self.last_state is None or now - self._last_telemetry < self.config.telemetry_period_s:
-            return
-        self._last_telemetry = now
+        self._mission_result(self.mission.tick(now))
+        due = self.streams.due(now)
+        named = now - self._last_telemetry >= self.config.telemetry_period_s
+        if named:
+            self._last_telemetry = now
+        telemetry = self._telemetry() if due or named else None
+        for message_id in sorted(due):
+            for data in self._stream(message_id, telemetry):
+                self.ground.send(data)
+        if named and telemetry is not None:
+            for data in telemetry.get(mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT, []):
+                self.ground.send(data)
+
+    def _telemetry(self) -> dict[int, list[bytes]] | None:
+        """The position messages and the follower's values now (None: no state yet)."""
+        assert self.interface is not None
+        if self.last_state is None:
+            return None
         t = Telemetry(self.last_time_usec or 0, self.last_state)
         out = self.last_step.followers if self.last_step is not None else None
         state = self.fleet.formation_state
@@ -301,8 +548,7 @@ class VesselAutopilot:
                 nn_output=out.nn_output[0],
                 varrho_hat=state.varrho_hat[0],
             )
-        for data in self.interface.telemetry(t):
-            self.ground.send(data)
+        return self.interface.telemetry(t)
 
     # --- the control step -----------------------------------------------------------------
 
@@ -334,7 +580,8 @@ class VesselAutopilot:
             if last - STALE_WINDOW_US <= t < last:
                 self.late_states += 1  # overtaken by a newer state: nothing to answer
                 return None
-        if last is not None and (t <= last or frame.reset_counter != self.reset_counter):
+        restarted = last is not None and (t <= last or frame.reset_counter != self.reset_counter)
+        if restarted:
             self._reset("simulator time went backwards or the simulator restarted")
         dt = self.config.dt_s
         if self.last_time_usec is not None and 0 < t - self.last_time_usec <= 10 * self._dt_us:
@@ -342,6 +589,8 @@ class VesselAutopilot:
         self.last_time_usec = t
         self.reset_counter = frame.reset_counter
         self.last_state = frame.state
+        if restarted:
+            self._retask()  # the leader's task again, from where the new simulator has it
         own = frame.state[None, :]
         self.bus.publish_position(t, float(own[0, 0]), float(own[0, 1]))
         leader_ne = np.zeros((0, 2))
@@ -355,12 +604,14 @@ class VesselAutopilot:
                 if self.mode == Mode.FAILSAFE:
                     self._set_mode(Mode.FORMATION, f"leader {self.spec.leader} regained")
         tau = np.zeros(2)
-        if self.armed and self.mode in ACTIVE_MODES:
+        if self.armed and self.mode in ACTIVE_MODES and self._has_task:
             if self._controller_clean and self.steps > 0:
-                self._reset("controller starts acting")
+                self._reset("controller starts acting", keep_leader_progress=True)
             self._controller_clean = False
             self.last_step = self.fleet.step(own, leader_ne, dt)
             tau = self.last_step.tau[0]
+            if self.tasking is not None:
+                self._progress((float(own[0, 0]), float(own[0, 1])))
         else:
             self._controller_clean = True
             self.last_step = None

@@ -256,7 +256,7 @@ def test_arm_and_modes_answered_and_followed(fleet: GroundStation):
     assert fleet.command(LEADER, arm, 1.0, target=42) is None  # not addressed to it
     assert fleet.command(LEADER, set_mode, custom, Mode.FAILSAFE) == mavlink.MAV_RESULT_DENIED
     assert fleet.command(FOLLOWER, set_mode, custom, Mode.LEADER_PATH) == mavlink.MAV_RESULT_DENIED
-    unsupported = mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH
+    unsupported = mavlink.MAV_CMD_NAV_TAKEOFF  # a boat does not take off
     assert fleet.command(LEADER, unsupported) == mavlink.MAV_RESULT_UNSUPPORTED
     hb = fleet.wait_type(LEADER, "HEARTBEAT")
     assert not hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED

@@ -14,9 +14,10 @@ Pure encoding and decoding, no I/O (the sockets live in each process's link modu
   (both in [−1, 1]; the rest 0), mode with MAV_MODE_FLAG_SAFETY_ARMED (128) when
   armed (a disarmed vessel gets zero thrust), flags bit 0 = lockstep.
 - Autopilot -> simulator, at 1 Hz and on every mode change: HEARTBEAT
-  (MAV_TYPE_SURFACE_BOAT, custom_mode = the autopilot's mode), which also tells
-  the simulator where the autopilot is; STATUSTEXT for events (failsafe entered
-  or left, controller reset), which the simulator logs.
+  (MAV_TYPE_SURFACE_BOAT, MAV_AUTOPILOT_ARDUPILOTMEGA, custom_mode = the
+  autopilot's mode), which also tells the simulator where the autopilot is;
+  STATUSTEXT for events (failsafe entered or left, controller reset), which the
+  simulator logs.
 """
 
 from __future__ import annotations
@@ -209,11 +210,12 @@ def encode_heartbeat(
     custom_mode: int = 0,
     system_status: int = mavlink.MAV_STATE_ACTIVE,
 ) -> bytes:
-    """A vessel's HEARTBEAT (to the simulator and to its ground station)."""
+    """A vessel's HEARTBEAT (to the simulator and to its ground station): an ArduPilot
+    Rover boat (see autopilot.modes)."""
     base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (ARMED_FLAG if armed else 0)
     msg = codec.heartbeat_encode(
         mavlink.MAV_TYPE_SURFACE_BOAT,
-        mavlink.MAV_AUTOPILOT_GENERIC,
+        mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
         base,
         custom_mode,
         system_status,
