@@ -14,6 +14,7 @@ from autopilot.bus import ZENOH_PORT_BASE, BusConfig, FleetBus
 from autopilot.gains import gains_by_name
 from autopilot.geo import GeoOrigin
 from autopilot.link import GCS_ADDRESS, GCS_PORT_BASE, GroundLink, SimulatorLink
+from autopilot.mission import read_mission_file
 from autopilot.vessel import AutopilotConfig, VesselAutopilot
 from vehicle_sim.cli_common import (
     add_scenario_options,
@@ -64,8 +65,14 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--gcs-address",
-        default=f"{GCS_ADDRESS[0]}:{GCS_ADDRESS[1]}",
-        help="where to send telemetry, HOST:PORT or 'none' (127.0.0.1:14550)",
+        action="append",
+        help="where to send telemetry, HOST:PORT (repeatable) or 'none' (127.0.0.1:14550)",
+    )
+    p.add_argument(
+        "--mission",
+        type=Path,
+        metavar="FILE",
+        help="a leader's mission at start: a QGC WPL 110 file (MAVProxy's 'wp save')",
     )
     p.add_argument(
         "--signing-key",
@@ -128,7 +135,8 @@ def _main(argv: list[str] | None) -> int:
     connect = args.zenoh_connect or (
         [endpoint(scenario.index[spec.leader])] if spec.leader is not None else []
     )
-    gcs_address = None if args.gcs_address == "none" else _address(args.gcs_address)
+    given = args.gcs_address or [f"{GCS_ADDRESS[0]}:{GCS_ADDRESS[1]}"]
+    gcs_addresses = tuple(_address(a) for a in given if a != "none")
     signing_key = read_key_file(args.signing_key) if args.signing_key else None
     try:
         origin = GeoOrigin(args.origin_lat, args.origin_lon)
@@ -137,7 +145,7 @@ def _main(argv: list[str] | None) -> int:
     ground = GroundLink(
         "127.0.0.1",
         args.gcs_port_base + index,
-        gcs_address,
+        gcs_addresses,
         new_codec(args.id, AUTOPILOT_COMPONENT_ID),
         signing_key,
     )
@@ -158,9 +166,14 @@ def _main(argv: list[str] | None) -> int:
         armed_at_start=args.armed_at_start,
         origin=origin,
     )
+    if args.mission is not None and spec.is_follower:
+        raise ConfigError(f"--mission: vessel {args.id} is a follower (a leader flies missions)")
+    mission = read_mission_file(args.mission, origin) if args.mission else None
     autopilot = VesselAutopilot(
         scenario, args.id, gains_by_name(args.gains), config, link, bus, ground
     )
+    if mission is not None:
+        autopilot.load_mission(mission)
     # A plain list, not a threading.Event: a handler that takes a lock deadlocks when a
     # second signal arrives while the first one's handler holds it (seen: SIGTERM twice).
     signals: list[int] = []
@@ -174,7 +187,7 @@ def _main(argv: list[str] | None) -> int:
         args.host,
         args.sim_port_base + index,
         ground.port,
-        args.gcs_address,
+        ", ".join(f"{h}:{p}" for h, p in gcs_addresses) or "none",
         "signed" if signing_key else "unsigned",
         listen,
     )

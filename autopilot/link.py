@@ -8,8 +8,8 @@ MAVLink, a message from another system than the simulator, an unexpected type,
 non-finite values.
 
 `GroundLink`, one UDP socket bound to 127.0.0.1:(GCS_PORT_BASE + index): sends the
-vessel's telemetry to the ground-station address (127.0.0.1:14550, the GCS
-convention) and to every address that sent it a valid MAVLink packet in the last
+vessel's telemetry to the ground-station addresses (127.0.0.1:14550, the GCS
+convention, by default) and to every address that sent it a valid MAVLink packet in the last
 PEER_EXPIRY_S seconds, so a GCS can also connect to the vessel's port
 (`mavproxy.py --master=udpout:127.0.0.1:14560`). What it receives goes to
 `autopilot.vehicle_interface`. With a signing key (`vehicle_sim.signing`) it signs
@@ -148,12 +148,12 @@ class GroundLink:
         self,
         host: str,
         port: int,
-        gcs_address: tuple[str, int] | None,
+        gcs_addresses: tuple[tuple[str, int], ...],
         codec: mavlink.MAVLink,
         signing_key: bytes | None = None,
     ) -> None:
         self.sock = bind_udp(host, port, "the ground-station link")
-        self.gcs_address = gcs_address
+        self.gcs_addresses = gcs_addresses
         self.codec = codec
         self.signing = LinkSigning(signing_key, codec) if signing_key is not None else None
         self._parser = new_codec(codec.srcSystem, codec.srcComponent)  # no key: checks are ours
@@ -199,14 +199,12 @@ class GroundLink:
                 out.append((msg, addr))
 
     def send(self, data: bytes) -> None:
-        """To the ground-station address and every live peer."""
+        """To the ground-station addresses and every live peer."""
         now = time.monotonic()
         for addr, heard in list(self.peers.items()):
             if now - heard > PEER_EXPIRY_S:
                 del self.peers[addr]
-        targets = set(self.peers)
-        if self.gcs_address is not None:
-            targets.add(self.gcs_address)
+        targets = set(self.peers) | set(self.gcs_addresses)
         for addr in targets:
             self.send_to(data, addr)
 

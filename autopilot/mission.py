@@ -27,8 +27,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
+
+from pymavlink import mavwp
 
 from autopilot.geo import GeoOrigin
+from vehicle_sim.errors import ConfigError
 from vehicle_sim.sitl_protocol import mavlink
 
 MAX_ITEMS = 1000  # a larger MISSION_COUNT: MAV_MISSION_NO_SPACE
@@ -417,3 +421,24 @@ class MissionProtocol:
     ) -> None:
         ack = mavlink.MAVLink_mission_ack_message(*partner.target, verdict, mission_type)
         self._send(result, ack, partner)
+
+
+def read_mission_file(path: Path, origin: GeoOrigin) -> tuple[MissionItem, ...]:
+    """A QGC WPL 110 file (what MAVProxy's `wp save` writes), read with pymavlink's
+    mavwp and checked item by item as an upload is; a bad file raises ConfigError."""
+    loader = mavwp.MAVWPLoader()
+    try:
+        loader.load(str(path))
+    except (OSError, ValueError, IndexError, mavwp.MAVWPError) as exc:
+        raise ConfigError(f"mission file {path}: {exc}") from None
+    items = tuple(MissionItem.from_message(loader.wp(i)) for i in range(loader.count()))
+    if not 1 <= len(items) <= MAX_ITEMS:
+        raise ConfigError(f"mission file {path}: {len(items)} items (1 to {MAX_ITEMS})")
+    for item in items:
+        verdict = validate_item(item, origin)
+        if verdict != mavlink.MAV_MISSION_ACCEPTED:
+            name = mavlink.enums["MAV_MISSION_RESULT"][verdict].name
+            raise ConfigError(
+                f"mission file {path}: item {item.seq} (command {item.command}): {name}"
+            )
+    return items

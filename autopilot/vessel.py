@@ -42,7 +42,7 @@ from autopilot.bus import LeaderSample
 from autopilot.fleet import FleetControl, FleetStep
 from autopilot.gains import FormationGains
 from autopilot.geo import GeoOrigin
-from autopilot.mission import MissionProtocol, MissionResult, Partner
+from autopilot.mission import MissionItem, MissionProtocol, MissionResult, Partner
 from autopilot.modes import Mode
 from autopilot.params import GCS_FS_HOLD, ParamTable, VesselSettings
 from autopilot.tasking import LeaderTasking, Reached
@@ -218,6 +218,12 @@ class VesselAutopilot:
             self.fleet.set_leader_path(
                 0, plan.path, plan.start_ne, plan.start_heading_rad, plan.keep_progress
             )
+
+    def load_mission(self, items: tuple[MissionItem, ...]) -> None:
+        """A mission in force from the start (`asv-autopilot --mission FILE`)."""
+        self.mission.items = items
+        self.mission.set_current(1)
+        self._retask()
 
     def _progress(self, position: tuple[float, float]) -> None:
         """Waypoints reached by the leader at this step: MISSION_ITEM_REACHED, the next

@@ -135,6 +135,8 @@ def sitl_command(out: Path, duration_s: float, ports: Ports, *extra: str) -> lis
         str(ports.gcs_base),
         "--gcs-port",
         str(ports.gcs),
+        "--user-gcs",
+        "none",  # a test stack never sends to 127.0.0.1:14550, where a user's GCS may listen
         *extra,
     ]
 

@@ -581,6 +581,7 @@ def launcher(out: Path, ports: Ports) -> list[str]:
         "--zenoh-port-base": ports.zenoh_base,
         "--gcs-port-base": ports.gcs_base,
         "--gcs-port": ports.gcs,
+        "--user-gcs": "none",
     }
     args = [str(a) for item in options.items() for a in item]
     return [sys.executable, "-m", "vehicle_sim.launch", "--quiet", *args]

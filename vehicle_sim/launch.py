@@ -27,7 +27,9 @@ from typing import IO
 from tqdm import tqdm
 
 from autopilot.bus import ZENOH_PORT_BASE
+from autopilot.geo import GeoOrigin
 from autopilot.link import GCS_ADDRESS, GCS_PORT_BASE
+from autopilot.mission import read_mission_file
 from vehicle_sim.cli_common import (
     add_scenario_options,
     add_spin_option,
@@ -36,6 +38,7 @@ from vehicle_sim.cli_common import (
     positive_float,
     run_main,
     scenario_from_args,
+    udp_address,
 )
 from vehicle_sim.errors import ConfigError
 from vehicle_sim.faults import LinkFaults, ProcessAction, ProcessFault
@@ -48,6 +51,8 @@ from vehicle_sim.signing import generate_key_file, read_key_file
 from vehicle_sim.sitl_protocol import SIM_PORT_BASE
 
 READY_TIMEOUT_S = 30.0
+STACK_GCS_PORT = 14549  # the stack's own (headless) ground station: 14550 is the user's
+INSTANCE_STEP = 100  # --instance N shifts every port by N·INSTANCE_STEP
 RRD_PARTS = ("sim.rrd", "gcs.rrd")  # the simulator's and the ground station's, merged
 
 
@@ -57,7 +62,14 @@ def parser() -> argparse.ArgumentParser:
         description="Run a formation as a SITL stack: simulator + an autopilot per vessel.",
     )
     add_scenario_options(p)
-    p.add_argument("--out", type=Path, default=None, help="run directory (runs/sitl-<scenario>)")
+    p.add_argument(
+        "--out",
+        action="append",
+        default=[],
+        metavar="DIR|udp:HOST:PORT",
+        help="the run directory (runs/sitl-<scenario>); or, repeatable, udp:HOST:PORT: "
+        "another ground-station output every vessel sends its telemetry to, as MAVProxy's --out",
+    )
     p.add_argument("--realtime", action="store_true", help="real-time clock instead of lockstep")
     p.add_argument("--speed", type=positive_float, default=1.0, help="real-time speed-up (1)")
     p.add_argument("--sim-port-base", type=port_number, default=SIM_PORT_BASE)
@@ -71,8 +83,37 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--gcs-port",
         type=port_number,
-        default=GCS_ADDRESS[1],
-        help=f"UDP port of the ground station on 127.0.0.1 ({GCS_ADDRESS[1]})",
+        default=STACK_GCS_PORT,
+        help=f"UDP port of the stack's own ground station on 127.0.0.1 ({STACK_GCS_PORT})",
+    )
+    p.add_argument(
+        "--user-gcs",
+        default=f"{GCS_ADDRESS[0]}:{GCS_ADDRESS[1]}",
+        metavar="HOST:PORT|none",
+        help="where a user's ground station listens (QGroundControl, mavproxy.py --master "
+        "udpin:127.0.0.1:14550): every vessel sends it its telemetry and takes its commands "
+        f"({GCS_ADDRESS[0]}:{GCS_ADDRESS[1]})",
+    )
+    p.add_argument(
+        "--instance",
+        type=int,
+        default=0,
+        metavar="N",
+        help=f"shift every port (simulator, Zenoh, vessels, ground stations) by {INSTANCE_STEP}·N, "
+        "to run two stacks side by side (0)",
+    )
+    p.add_argument(
+        "--user-arms",
+        action="store_true",
+        help="leave arming to the user's ground station: the stack's ground station only "
+        "records, and the simulator runs with the vessels disarmed until armed",
+    )
+    p.add_argument(
+        "--mission",
+        type=Path,
+        metavar="FILE",
+        help="a mission for the formation's leader (its first leader) at start: a QGC WPL 110 "
+        "file (MAVProxy's 'wp save'); it flies it in AUTO (LEADER_PATH)",
     )
     p.add_argument(
         "--gcs-port-base",
@@ -287,7 +328,7 @@ def _start_gcs(
         f"127.0.0.1:{args.gcs_port}",
         "--tlog",
         str(out / "gcs.tlog"),
-        "--start",
+        *([] if args.user_arms else ["--start"]),
         "--expect",
         str(len(scenario.vessels)),
         *signing,
@@ -305,8 +346,37 @@ def _start_gcs(
     return gcs
 
 
+def _ports(args: argparse.Namespace) -> tuple[Path | None, list[str]]:
+    """The run directory and the vessels' ground-station outputs (HOST:PORT) from --out,
+    --user-gcs and --gcs-port; every port shifted by --instance (in place)."""
+    if not 0 <= args.instance <= 50:
+        raise ConfigError(f"--instance must be in 0..50, got {args.instance}")
+    shift = INSTANCE_STEP * args.instance
+    dirs = [o for o in args.out if not o.startswith(("udp:", "udpout:"))]
+    if len(dirs) > 1:
+        raise ConfigError(f"--out: one run directory, got {', '.join(dirs)}")
+    outputs = []
+    for o in [o for o in args.out if o not in dirs]:
+        try:
+            host, port = udp_address(o.split(":", 1)[1])
+        except argparse.ArgumentTypeError as exc:
+            raise ConfigError(f"--out {o}: {exc}") from None
+        outputs.append(f"{host}:{port}")
+    if args.user_gcs != "none":
+        try:
+            host, port = udp_address(args.user_gcs)
+        except argparse.ArgumentTypeError as exc:
+            raise ConfigError(f"--user-gcs: {exc}") from None
+        outputs.insert(0, f"{host}:{port_number(str(port + shift))}")
+    for name in ("sim_port_base", "zenoh_port_base", "gcs_port_base", "gcs_port"):
+        setattr(args, name, port_number(str(getattr(args, name) + shift)))
+    outputs.append(f"127.0.0.1:{args.gcs_port}")
+    return (Path(dirs[0]) if dirs else None), outputs
+
+
 def _main(argv: list[str] | None) -> int:
     args = parser().parse_args(argv)
+    run_dir, outputs = _ports(args)
     scenario = scenario_from_args(args)
     LinkFaults.parse(args.link_faults)  # bad specs fail here, before any process starts
     LinkFaults.parse(args.zenoh_faults)
@@ -316,12 +386,14 @@ def _main(argv: list[str] | None) -> int:
     for f in process_faults:
         if f.vessel_id not in scenario.index:
             raise ConfigError(f"--{f.action.value}: no vessel {f.vessel_id} in {scenario.name}")
-    out = output_dir(args.out or Path("runs") / f"sitl-{scenario.name}").resolve()
+    if args.mission is not None:
+        read_mission_file(args.mission, GeoOrigin())  # a bad file fails here, before any start
+    out = output_dir(run_dir or Path("runs") / f"sitl-{scenario.name}").resolve()
     common = ["--scenario", args.scenario, "--dt", str(args.dt)]
     signing = _signing_options(args)
     stack = Stack(out)
     try:
-        return _run(args, scenario, out, common, stack, process_faults, signing)
+        return _run(args, scenario, out, common, stack, process_faults, signing, outputs)
     finally:
         stack.stop()
         _merge_recordings(out)
@@ -357,6 +429,7 @@ def _run(
     stack: Stack,
     process_faults: list[ProcessFault],
     signing: list[str],
+    outputs: list[str],
 ) -> int:
     gcs = _start_gcs(args, scenario, out, stack, signing)
     spin = ["--spin-ms", str(args.spin_ms)]  # the simulator's and every autopilot's
@@ -374,7 +447,7 @@ def _run(
             str(args.autopilot_timeout),
             "--out",
             str(out),
-            "--wait-armed",  # step 0 once the ground station armed every vessel
+            *([] if args.user_arms else ["--wait-armed"]),  # step 0 once the GCS armed all
             "--rrd",
             str(out / RRD_PARTS[0]),
             "--recording-id",
@@ -406,6 +479,7 @@ def _run(
     controller = ["--controller", args.controller] if args.controller else []
     rt = [*(["--realtime"] if args.realtime else []), *spin]
     zenoh_faults = ["--zenoh-faults", args.zenoh_faults, "--fault-seed", str(args.fault_seed)]
+    first_leader = scenario.leaders[0] if args.mission is not None else None
     autopilot_args = {
         v.id: [
             *common,
@@ -417,8 +491,8 @@ def _run(
             str(args.sim_port_base),
             "--gcs-port-base",
             str(args.gcs_port_base),
-            "--gcs-address",
-            f"127.0.0.1:{args.gcs_port}",
+            *(x for address in outputs for x in ("--gcs-address", address)),
+            *(["--mission", str(args.mission.resolve())] if v == first_leader else []),
             *zenoh,
             *zenoh_faults,
             *controller,
