@@ -29,7 +29,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pymavlink import mavwp
+from pymavlink import mavutil, mavwp
 
 from autopilot.geo import GeoOrigin
 from vehicle_sim.errors import ConfigError
@@ -426,6 +426,7 @@ class MissionProtocol:
 def read_mission_file(path: Path, origin: GeoOrigin) -> tuple[MissionItem, ...]:
     """A QGC WPL 110 file (what MAVProxy's `wp save` writes), read with pymavlink's
     mavwp and checked item by item as an upload is; a bad file raises ConfigError."""
+    mavutil.set_dialect("common")  # mavwp builds its items with mavutil's (MAVLink 2) dialect
     loader = mavwp.MAVWPLoader()
     try:
         loader.load(str(path))
