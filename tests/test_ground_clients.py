@@ -1,0 +1,205 @@
+"""The formation flown from a ground station over 127.0.0.1: a pymavlink ground station
+that replays QGroundControl's connect requests, sends bad input and flies a mission,
+then a guided target. Every wait is for an event, with a generous timeout; no verdict depends
+on the wall clock's speed."""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil
+
+from autopilot.geo import GeoOrigin
+from autopilot.modes import Mode
+from tests.sitl_helpers import HOST, SitlStack, port_plan, sitl_command
+
+mavlink = mavutil.mavlink
+LEADER, FOLLOWER = 5, 1
+FLEET = (5, 1, 2, 3, 4)
+ORIGIN = GeoOrigin()
+# 5 waypoints ahead of paper-line's leader (it starts at N 4 E 0 heading north)
+WAYPOINTS_NE = ((12.0, 0.0), (20.0, 3.0), (28.0, 0.0), (36.0, -3.0), (44.0, 0.0))
+
+
+class UserGcs:
+    """A user's ground station listening on 127.0.0.1:PORT (pymavlink udpin)."""
+
+    def __init__(self, port: int) -> None:
+        self.conn = mavutil.mavlink_connection(f"udpin:{HOST}:{port}", source_system=255)
+        self.mav = self.conn.mav
+        self.seen: list[mavlink.MAVLink_message] = []
+
+    def close(self) -> None:
+        self.conn.close()
+
+    def wait(
+        self,
+        kind: str,
+        sysid: int | None = None,
+        cond: Callable[[mavlink.MAVLink_message], bool] = lambda m: True,
+        timeout_s: float = 30.0,
+    ) -> mavlink.MAVLink_message:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            m = self.conn.recv_match(blocking=True, timeout=0.2)
+            if m is None:
+                continue
+            self.seen.append(m)
+            if m.get_type() == kind and sysid in (None, m.get_srcSystem()) and cond(m):
+                return m
+        raise AssertionError(f"no {kind} from {sysid} in {timeout_s} s")
+
+    def command(self, sysid: int, cmd: int, *params: float) -> int:
+        p = [*params, *[0.0] * (7 - len(params))]
+        self.mav.command_long_send(sysid, 1, cmd, 0, *p)
+        ack = self.wait("COMMAND_ACK", sysid, lambda m: m.command == cmd, 10.0)
+        return ack.result
+
+    def command_int(self, sysid: int, cmd: int, frame: int, lat: float, lon: float) -> int:
+        x, y = (round(v * 1e7) if math.isfinite(v) else 2**31 - 1 for v in (lat, lon))
+        self.mav.command_int_send(sysid, 1, frame, cmd, 0, 0, -1, 1, 0, 0, x, y, 0)
+        return self.wait("COMMAND_ACK", sysid, lambda m: m.command == cmd, 10.0).result
+
+    def upload(self, sysid: int, items: list[tuple[int, float, float, float]]) -> int:
+        """(command, param2, north, east) items; item 0 home. The final MISSION_ACK type."""
+        self.mav.mission_count_send(sysid, 1, len(items), 0)
+        while True:
+            m = self.wait_any(("MISSION_REQUEST_INT", "MISSION_ACK"), sysid, 10.0)
+            if m.get_type() == "MISSION_ACK":
+                return m.type
+            command, p2, north, east = items[m.seq]
+            lat, lon = ORIGIN.to_latlon(north, east)
+            frame = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+            self.mav.mission_item_int_send(
+                sysid, 1, m.seq, frame, command, 0, 1, 0, p2, 0, 0,
+                round(lat * 1e7), round(lon * 1e7), 0,
+            )  # fmt: skip
+
+    def wait_any(self, kinds: tuple[str, ...], sysid: int, timeout_s: float):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            m = self.conn.recv_match(type=list(kinds), blocking=True, timeout=0.2)
+            if m is not None and m.get_srcSystem() == sysid:
+                return m
+        raise AssertionError(f"none of {kinds} from {sysid} in {timeout_s} s")
+
+
+@pytest.fixture
+def stack(tmp_path: Path) -> Iterator[tuple[SitlStack, UserGcs]]:
+    ports = port_plan(5)
+    cmd = sitl_command(
+        tmp_path / "run", 3000.0, ports, "--realtime", "--speed", "3", "--user-arms",
+        "--user-gcs", f"{HOST}:{ports.spare}",
+    )  # fmt: skip
+    sitl = SitlStack(tmp_path / "logs")
+    gcs = UserGcs(ports.spare)
+    try:
+        sitl.start("sitl", "vehicle_sim.launch", cmd[3:])
+        yield sitl, gcs
+    finally:
+        gcs.close()
+        sitl.stop()
+
+
+@pytest.mark.e2e
+@pytest.mark.usefixtures("warm_jit_cache")
+def test_qgc_connect_bad_input_and_a_mission_flown(stack: tuple[SitlStack, UserGcs]):
+    _, gcs = stack
+    hb = gcs.wait("HEARTBEAT", LEADER, timeout_s=60.0)
+    assert hb.autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+    assert hb.type == mavlink.MAV_TYPE_SURFACE_BOAT and hb.custom_mode == Mode.LEADER_PATH
+    # QGroundControl's connect (InitialConnectStateMachine, APMFirmwarePlugin): every one answered
+    ok, denied = mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_DENIED
+    request, interval = mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+    assert gcs.command(LEADER, request, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == ok
+    version = gcs.wait("AUTOPILOT_VERSION", LEADER)
+    assert version.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    assert version.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    assert not version.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+    assert gcs.command(LEADER, request, 397) == denied  # COMPONENT_METADATA
+    for stream in range(7):
+        gcs.mav.request_data_stream_send(LEADER, 1, stream, 4, 1)
+    assert gcs.command(LEADER, interval, mavlink.MAVLINK_MSG_ID_HOME_POSITION, 1e6) == ok
+    home = gcs.wait("HOME_POSITION", LEADER)
+    assert (round(home.x, 3), round(home.y, 3)) == (4.0, 0.0)
+    assert gcs.command(LEADER, interval, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 1e6) == denied
+    gcs.mav.param_request_list_send(LEADER, 1)
+    gcs.wait("PARAM_VALUE", LEADER)
+    for kind in (0, 1, 2):  # mission, fence, rally
+        gcs.mav.mission_request_list_send(LEADER, 1, kind)
+        assert gcs.wait("MISSION_COUNT", LEADER, lambda m, k=kind: m.mission_type == k).count == 0
+    gcs.mav.system_time_send(int(time.time() * 1e6), 0)
+    gcs.wait("SYSTEM_TIME", LEADER)
+    gcs.mav.timesync_send(0, 12345)
+    gcs.wait("TIMESYNC", LEADER, lambda m: m.ts1 == 12345 and m.tc1 > 0)
+    gcs.mav.ping_send(777, 3, 0, 0)
+    gcs.wait("PING", LEADER, lambda m: m.time_usec == 777 and m.target_system == 255)
+    gps = gcs.wait("GPS_RAW_INT", LEADER)
+    assert gps.fix_type == mavlink.GPS_FIX_TYPE_3D_FIX and gps.satellites_visible > 0
+
+    # bad input: refused, answered, nothing changes
+    assert gcs.command(LEADER, 31010) == mavlink.MAV_RESULT_UNSUPPORTED
+    speed = mavlink.MAV_CMD_DO_CHANGE_SPEED
+    assert gcs.command(LEADER, speed, 1, 100.0) == denied
+    assert gcs.command(LEADER, speed, 1, math.nan) == denied
+    assert gcs.command(FOLLOWER, speed, 1, 0.4) == denied
+    reposition = mavlink.MAV_CMD_DO_REPOSITION
+    frame = mavlink.MAV_FRAME_GLOBAL_INT
+    assert gcs.command_int(LEADER, reposition, frame, 91.0, 10.4) == denied
+    assert gcs.command_int(LEADER, reposition, frame, math.nan, 10.4) == denied
+    lat, lon = ORIGIN.to_latlon(20.0, 0.0)
+    assert gcs.command_int(FOLLOWER, reposition, frame, lat, lon) == denied
+    wp = mavlink.MAV_CMD_NAV_WAYPOINT
+    mission = [(wp, 0.0, 4.0, 0.0), *((wp, 0.0, n, e) for n, e in WAYPOINTS_NE)]
+    assert gcs.upload(FOLLOWER, mission) == mavlink.MAV_MISSION_DENIED
+    assert gcs.upload(LEADER, [(wp, 0.0, 4.0, 0.0), (31010, 0.0, 0.0, 0.0)]) == (
+        mavlink.MAV_MISSION_UNSUPPORTED
+    )
+    gcs.mav.mission_request_list_send(LEADER, 1, 0)
+    assert gcs.wait("MISSION_COUNT", LEADER, lambda m: m.mission_type == 0).count == 0
+
+    # the mission: uploaded, read back, flown in AUTO by the leader with its formation
+    assert gcs.upload(LEADER, mission) == mavlink.MAV_MISSION_ACCEPTED
+    gcs.mav.mission_request_list_send(LEADER, 1, 0)
+    assert gcs.wait("MISSION_COUNT", LEADER, lambda m: m.mission_type == 0).count == 6
+    arm = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+    for vid in FLEET:
+        assert gcs.command(vid, arm, 1.0) == ok  # the user arms (--user-arms)
+    reached = []
+    for seq in range(1, 6):
+        m = gcs.wait("MISSION_ITEM_REACHED", LEADER, lambda m, s=seq: m.seq == s, 240.0)
+        reached.append(m.seq)
+    assert reached == [1, 2, 3, 4, 5]
+    current = gcs.wait("MISSION_CURRENT", LEADER, lambda m: m.mission_state == 5, 10.0)
+    assert current.total == 6
+    # the followers kept their formation (FORMATION, not FAILSAFE), errors reported
+    for vid in (1, 2, 3, 4):
+        assert gcs.wait("HEARTBEAT", vid).custom_mode == Mode.FORMATION
+    # the leader stops at the last waypoint
+    last = WAYPOINTS_NE[-1]
+    still = gcs.wait(
+        "LOCAL_POSITION_NED",
+        LEADER,
+        lambda m: math.hypot(m.vx, m.vy) < 0.05 and math.hypot(m.x - last[0], m.y - last[1]) < 3,
+        120.0,
+    )
+    assert math.hypot(still.x - last[0], still.y - last[1]) < 3.0
+
+    # GUIDED by DO_REPOSITION (MAVSDK's goto_location): goes there and stops
+    lat, lon = ORIGIN.to_latlon(40.0, 8.0)
+    assert gcs.command_int(LEADER, reposition, frame, lat, lon) == ok
+    gcs.wait("HEARTBEAT", LEADER, lambda m: m.custom_mode == Mode.GUIDED, 10.0)
+    assert gcs.command(LEADER, speed, 1, 0.4) == ok
+    gcs.wait(
+        "LOCAL_POSITION_NED",
+        LEADER,
+        lambda m: math.hypot(m.vx, m.vy) < 0.05 and math.hypot(m.x - 40.0, m.y - 8.0) < 3,
+        240.0,
+    )
