@@ -43,11 +43,17 @@ from vehicle_sim.sitl_protocol import encode_heartbeat, encode_statustext, mavli
 
 # The sensors a ground station checks in SYS_STATUS (MAVProxy warns of a fence breach
 # unless the geofence reads healthy): all present, enabled and healthy in simulation.
+# MAVSDK's health needs the gyro, accelerometer and compass healthy and the pre-arm
+# check passed (the vessel can always be armed).
 _SENSORS = (
     mavlink.MAV_SYS_STATUS_SENSOR_GPS
     | mavlink.MAV_SYS_STATUS_AHRS
     | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
     | mavlink.MAV_SYS_STATUS_GEOFENCE
+    | mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | mavlink.MAV_SYS_STATUS_PREARM_CHECK
 )
 
 
@@ -478,9 +484,10 @@ class VehicleInterface:
         """A message built elsewhere (the mission protocol's), from this vessel."""
         return message.pack(self.codec)
 
-    def telemetry(self, t: Telemetry) -> dict[int, list[bytes]]:
+    def telemetry(self, t: Telemetry) -> dict[int, list[mavlink.MAVLink_message]]:
         """ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT, GPS_RAW_INT and the
-        follower's NAMED_VALUE_FLOATs, by message id."""
+        follower's NAMED_VALUE_FLOATs, by message id, to be packed (`pack`) as they are
+        sent: a signed link needs its timestamps in the order sent."""
         c = self.codec
         ms = t.time_usec // 1000 % 2**32
         x, y, psi, u, v, r = (float(a) for a in t.state)
@@ -520,7 +527,7 @@ class VehicleInterface:
                 12,  # satellites: simulated
             ),
         }
-        out = {k: [m.pack(c)] for k, m in messages.items()}
+        out = {k: [m] for k, m in messages.items()}
         named: list[tuple[bytes, float]] = []
         if t.formation_error is not None:
             named += [(b"rho_err", t.formation_error[0]), (b"lam_err", t.formation_error[1])]
@@ -529,7 +536,7 @@ class VehicleInterface:
         if t.varrho_hat is not None:
             named += [(b"varrho_0", t.varrho_hat[0]), (b"varrho_1", t.varrho_hat[1])]
         out[mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT] = [
-            c.named_value_float_encode(ms, name, float(value)).pack(c)
+            c.named_value_float_encode(ms, name, float(value))
             for name, value in named
             if math.isfinite(value)
         ]

@@ -312,13 +312,14 @@ class VesselAutopilot:
         elif isinstance(request, GotoRequest | SpeedRequest | SetCurrentRequest):
             self._task_request(request, msg, addr)
         elif isinstance(request, MessageRequest):
-            data = self._message(request.message_id)
-            result = mavlink.MAV_RESULT_DENIED if data is None else mavlink.MAV_RESULT_ACCEPTED
-            if data is None:
+            known = request.message_id in STREAMS or request.message_id in ONE_SHOT
+            result = mavlink.MAV_RESULT_ACCEPTED if known else mavlink.MAV_RESULT_DENIED
+            if not known:
                 self._refuse(f"request of message {request.message_id}")
             self.ground.send_to(reply.command_ack(request.command, result), addr)
-            if data is not None:
-                self.ground.send_to(data, addr)
+            if known:  # packed after the ACK: signed timestamps go up in the order sent
+                for data in self._message(request.message_id):
+                    self.ground.send_to(data, addr)
         elif isinstance(request, IntervalRequest):
             if self.streams.set_interval(request.message_id, request.interval_us):
                 result = mavlink.MAV_RESULT_ACCEPTED
@@ -446,18 +447,18 @@ class VesselAutopilot:
             )
         return float(x + dn), float(y + de)
 
-    def _message(self, message_id: int) -> bytes | None:
-        """One message by id, for REQUEST_MESSAGE (None: not one this vessel sends)."""
+    def _message(self, message_id: int) -> list[bytes]:
+        """Message `message_id` (of STREAMS or ONE_SHOT) now, for REQUEST_MESSAGE."""
         assert self.interface is not None
         if message_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
-            return self.interface.heartbeat(self.mode, self.armed)
+            return [self.interface.heartbeat(self.mode, self.armed)]
         if message_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
-            return self.interface.autopilot_version()
-        if message_id not in STREAMS and message_id not in ONE_SHOT:
-            return None
-        return b"".join(self._stream(message_id, self._telemetry()))
+            return [self.interface.autopilot_version()]
+        return self._stream(message_id, self._telemetry())
 
-    def _stream(self, message_id: int, telemetry: dict[int, list[bytes]] | None) -> list[bytes]:
+    def _stream(
+        self, message_id: int, telemetry: dict[int, list[mavlink.MAVLink_message]] | None
+    ) -> list[bytes]:
         """The packets of stream `message_id` now ([] if it needs a state not yet had)."""
         assert self.interface is not None
         t_us = self.last_time_usec or 0
@@ -469,7 +470,7 @@ class VesselAutopilot:
             return [self.interface.pack(self._mission_current())]
         if message_id == mavlink.MAVLINK_MSG_ID_HOME_POSITION:
             return [self.interface.home_position(self.home_ne, t_us)]
-        return (telemetry or {}).get(message_id, [])
+        return [self.interface.pack(m) for m in (telemetry or {}).get(message_id, [])]
 
     def _time_answer(self, msg: mavlink.MAVLink_message) -> bytes:
         assert self.interface is not None
@@ -537,9 +538,9 @@ class VesselAutopilot:
                 self.ground.send(data)
         if named and telemetry is not None:
             for data in telemetry.get(mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT, []):
-                self.ground.send(data)
+                self.ground.send(self.interface.pack(data))
 
-    def _telemetry(self) -> dict[int, list[bytes]] | None:
+    def _telemetry(self) -> dict[int, list[mavlink.MAVLink_message]] | None:
         """The position messages and the follower's values now (None: no state yet)."""
         assert self.interface is not None
         if self.last_state is None:

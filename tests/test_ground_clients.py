@@ -203,3 +203,101 @@ def test_qgc_connect_bad_input_and_a_mission_flown(stack: tuple[SitlStack, UserG
         lambda m: math.hypot(m.vx, m.vy) < 0.05 and math.hypot(m.x - 40.0, m.y - 8.0) < 3,
         240.0,
     )
+
+
+def _until(condition: Callable[[], object], timeout_s: float, what: str) -> object:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if value := condition():
+            return value
+        time.sleep(0.2)
+    raise AssertionError(f"{what}: not within {timeout_s} s")
+
+
+@pytest.mark.e2e
+@pytest.mark.usefixtures("warm_jit_cache")
+def test_mavsdk_health_modes_mission_hold_and_rtl(tmp_path: Path, record_property):
+    from mavsdk import ComponentType, Configuration, Mavsdk
+    from mavsdk.plugins.action import Action, ActionError, ActionResult
+    from mavsdk.plugins.mission_raw import MissionItem, MissionRaw
+    from mavsdk.plugins.telemetry import FlightMode, Telemetry
+
+    ports = port_plan(5)
+    cmd = sitl_command(
+        tmp_path / "run", 3000.0, ports, "--realtime", "--speed", "3", "--user-arms",
+        "--user-gcs", f"{HOST}:{ports.spare}",
+    )  # fmt: skip
+    sitl = SitlStack(tmp_path / "logs")
+    sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+    try:
+        sitl.start("sitl", "vehicle_sim.launch", cmd[3:])
+        sdk.add_any_connection(f"udpin://{HOST}:{ports.spare}")
+        systems = {}
+
+        def all_five() -> bool:
+            systems.update({s.get_system_id(): s for s in sdk.get_systems()})
+            return set(FLEET) <= set(systems)
+
+        _until(all_five, 90.0, "MAVSDK sees the five vessels")
+        leader, follower = systems[LEADER], systems[FOLLOWER]
+        telemetry = Telemetry(leader)
+        seen = time.monotonic()
+        _until(telemetry.health_all_ok, 60.0, "health all ok")
+        record_property("mavsdk_health_s", round(time.monotonic() - seen, 2))  # not asserted
+        health = telemetry.health()
+        assert health.is_home_position_ok and health.is_global_position_ok and health.is_armable
+        assert telemetry.flight_mode() == FlightMode.MISSION  # AUTO (LEADER_PATH), by name
+        assert Telemetry(follower).flight_mode() == FlightMode.FOLLOW_ME  # FORMATION
+        for vid in FLEET:
+            Action(systems[vid]).arm()
+        # a raw mission (item 0 home, ArduPilot's convention), started
+        frame = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+        items = []
+        for seq, (north, east) in enumerate(((4.0, 0.0), (14.0, 0.0), (22.0, 3.0))):
+            lat, lon = ORIGIN.to_latlon(north, east)
+            items.append(
+                MissionItem(
+                    seq,
+                    frame,
+                    mavlink.MAV_CMD_NAV_WAYPOINT,
+                    0,
+                    1,
+                    0.0,
+                    0.0,
+                    0.0,
+                    0.0,
+                    round(lat * 1e7),
+                    round(lon * 1e7),
+                    0.0,
+                    0,
+                )
+            )
+        mission = MissionRaw(leader)
+        mission.upload_mission(items)
+        assert len(mission.download_mission()) == 3
+        mission.start_mission()
+
+        def north() -> float:
+            return telemetry.position_velocity_ned().position.north_m
+
+        _until(lambda: north() > 13.0, 240.0, "the leader flies to waypoint 1")
+        action = Action(leader)
+        action.hold()
+        _until(lambda: telemetry.flight_mode() == FlightMode.HOLD, 10.0, "HOLD shown")
+        action.return_to_launch()
+        _until(lambda: telemetry.flight_mode() == FlightMode.RETURN_TO_LAUNCH, 10.0, "RTL shown")
+
+        def home_and_still() -> bool:
+            pv = telemetry.position_velocity_ned()
+            speed = math.hypot(pv.velocity.north_m_s, pv.velocity.east_m_s)
+            return math.hypot(pv.position.north_m - 4.0, pv.position.east_m) < 3.0 and speed < 0.05
+
+        _until(home_and_still, 300.0, "the leader back home and stopped")
+        # refused honestly: a follower does not return to launch
+        with pytest.raises(ActionError) as refused:
+            Action(follower).return_to_launch()
+        assert refused.value.result == ActionResult.COMMAND_DENIED
+        assert Telemetry(follower).flight_mode() == FlightMode.FOLLOW_ME
+    finally:
+        sdk.destroy()
+        sitl.stop()
