@@ -252,7 +252,7 @@ def test_mavsdk_health_modes_mission_hold_and_rtl(tmp_path: Path, record_propert
             Action(systems[vid]).arm()
         # a raw mission (item 0 home, ArduPilot's convention), started
         frame = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
-        items = []
+        items = []  # MAVSDK wants exactly one item with current = 1: home's
         for seq, (north, east) in enumerate(((4.0, 0.0), (14.0, 0.0), (22.0, 3.0))):
             lat, lon = ORIGIN.to_latlon(north, east)
             items.append(
@@ -260,7 +260,7 @@ def test_mavsdk_health_modes_mission_hold_and_rtl(tmp_path: Path, record_propert
                     seq,
                     frame,
                     mavlink.MAV_CMD_NAV_WAYPOINT,
-                    0,
+                    int(seq == 0),
                     1,
                     0.0,
                     0.0,
