@@ -66,6 +66,9 @@ class Reached:
 
 
 class LeaderTasking:
+    """A leader's task in each mode, its speed in force and its progress (see the module
+    docstring); `make_plan` gives the path to fly, `progress` what it reached."""
+
     def __init__(
         self,
         scenario_path: Path,
@@ -178,7 +181,9 @@ def _waypoint_plan(
     last, arc = position_ne, 0.0
     for seq, north, east, radius, speed in legs:
         step = math.hypot(north - last[0], east - last[1])
-        if step >= MIN_LEG_M:  # a point on top of the previous one has no leg of its own
+        # a point on top of the previous one has no leg of its own, nor has a first point
+        # within its acceptance radius of the leader (it is reached: no turning back to it)
+        if step >= MIN_LEG_M and (points or step > radius):
             points.append((north, east))
             speeds.append(speed)
             arc += step

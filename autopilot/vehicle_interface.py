@@ -11,7 +11,8 @@ What it sends:
   armed, custom_mode from `autopilot.modes`, system_status STANDBY (disarmed),
   ACTIVE (armed) or CRITICAL (FAILSAFE);
 - the streams of `STREAMS` at their default periods, each changeable with
-  SET_MESSAGE_INTERVAL and sent once on REQUEST_MESSAGE: SYS_STATUS, SYSTEM_TIME,
+  SET_MESSAGE_INTERVAL (and by group with REQUEST_DATA_STREAM, ArduPilot's groups
+  `STREAM_GROUPS`) and sent once on REQUEST_MESSAGE: SYS_STATUS, SYSTEM_TIME,
   MISSION_CURRENT (1 Hz), GPS_RAW_INT (a 3-D fix from the simulator's truth),
   ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT (10 Hz), HOME_POSITION (the
   start position; off until asked for, as ArduPilot); for a follower
@@ -121,6 +122,8 @@ class NotForUs:
 
 @dataclass(frozen=True)
 class SpeedRequest:
+    """DO_CHANGE_SPEED: the leader's speed from now on (a follower's is its formation's)."""
+
     speed: float  # checked by `mission.speed_setting`: m/s, NO_CHANGE or DEFAULT_SPEED
     command: int
 
@@ -147,7 +150,19 @@ class MessageRequest:
 
 
 @dataclass(frozen=True)
+class DataStreamRequest:
+    """REQUEST_DATA_STREAM (the older stream request, MAVProxy's and QGroundControl's for
+    ArduPilot): the streams of one MAV_DATA_STREAM group at `rate_hz`, or off."""
+
+    stream_id: int
+    rate_hz: int
+    start: bool
+
+
+@dataclass(frozen=True)
 class IntervalRequest:
+    """SET_MESSAGE_INTERVAL for one of the streams."""
+
     message_id: int
     interval_us: float  # −1 off, 0 the default period
     command: int
@@ -155,6 +170,8 @@ class IntervalRequest:
 
 @dataclass(frozen=True)
 class SetCurrentRequest:
+    """DO_SET_MISSION_CURRENT: the mission item to fly to next."""
+
     seq: int
     command: int
 
@@ -183,6 +200,7 @@ Request = (
     | GotoRequest
     | MessageRequest
     | IntervalRequest
+    | DataStreamRequest
     | SetCurrentRequest
     | MissionRequest
     | TimeRequest
@@ -191,9 +209,8 @@ Request = (
 )
 
 # Messages a ground station sends that need no answer (its heartbeat is the GCS
-# link's liveness; REQUEST_DATA_STREAM is the deprecated stream request:
-# SET_MESSAGE_INTERVAL is the one honoured).
-_QUIET = {"HEARTBEAT", "REQUEST_DATA_STREAM"}
+# link's liveness).
+_QUIET = {"HEARTBEAT"}
 _GLOBAL_FRAMES = {
     mavlink.MAV_FRAME_GLOBAL,
     mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
@@ -254,6 +271,8 @@ def decode_request(
         if not msg.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return Refusal(mavlink.MAVLINK_MSG_ID_SET_MODE, mavlink.MAV_RESULT_DENIED, "no mode")
         return ModeRequest(msg.custom_mode, mavlink.MAVLINK_MSG_ID_SET_MODE)
+    if kind == "REQUEST_DATA_STREAM":
+        return DataStreamRequest(msg.req_stream_id, msg.req_message_rate, bool(msg.start_stop))
     if kind == "PARAM_REQUEST_LIST":
         return ParamListRequest()
     if kind == "PARAM_REQUEST_READ":
@@ -355,8 +374,27 @@ STREAMS: dict[int, float | None] = {
     mavlink.MAVLINK_MSG_ID_ATTITUDE: 0.1,
     mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 0.1,
     mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 0.1,
+    mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT: 0.1,  # a follower's values
     mavlink.MAVLINK_MSG_ID_HOME_POSITION: None,
 }
+# REQUEST_DATA_STREAM's groups (ArduPilot's: EXTENDED_STATUS, POSITION, EXTRA1, EXTRA3)
+STREAM_GROUPS: dict[int, tuple[int, ...]] = {
+    mavlink.MAV_DATA_STREAM_EXTENDED_STATUS: (
+        mavlink.MAVLINK_MSG_ID_SYS_STATUS,
+        mavlink.MAVLINK_MSG_ID_GPS_RAW_INT,
+        mavlink.MAVLINK_MSG_ID_MISSION_CURRENT,
+    ),
+    mavlink.MAV_DATA_STREAM_POSITION: (
+        mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+        mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+    ),
+    mavlink.MAV_DATA_STREAM_EXTRA1: (mavlink.MAVLINK_MSG_ID_ATTITUDE,),
+    mavlink.MAV_DATA_STREAM_EXTRA3: (
+        mavlink.MAVLINK_MSG_ID_SYSTEM_TIME,
+        mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT,
+    ),
+}
+STREAM_GROUPS[mavlink.MAV_DATA_STREAM_ALL] = tuple(x for g in STREAM_GROUPS.values() for x in g)
 # What REQUEST_MESSAGE can ask for: the streams, and these once
 ONE_SHOT = {mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, mavlink.MAVLINK_MSG_ID_HEARTBEAT}
 # Honest AUTOPILOT_VERSION capabilities: what this vessel implements
@@ -392,6 +430,13 @@ class StreamSchedule:
         else:
             self.periods[message_id] = max(interval_us / 1e6, MIN_INTERVAL_S)
         return True
+
+    def set_group_rate(self, stream_id: int, rate_hz: int, start: bool) -> None:
+        """REQUEST_DATA_STREAM: a group's streams at rate_hz (0 or not start: off; a group
+        this vessel does not have: nothing)."""
+        for k in STREAM_GROUPS.get(stream_id, ()):
+            on = start and rate_hz > 0
+            self.periods[k] = max(1.0 / rate_hz, MIN_INTERVAL_S) if on else None
 
     def due(self, now_s: float) -> set[int]:
         """The streams due now (each counted as sent)."""

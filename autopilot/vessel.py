@@ -50,6 +50,7 @@ from autopilot.vehicle_interface import (
     ONE_SHOT,
     STREAMS,
     ArmRequest,
+    DataStreamRequest,
     GotoRequest,
     IntervalRequest,
     MessageRequest,
@@ -178,7 +179,6 @@ class VesselAutopilot:
         self.refused: dict[str, int] = {}  # ground-station requests refused, by reason
         self._dt_us = round(config.dt_s * 1e6)
         self._last_heartbeat = 0.0
-        self._last_telemetry = 0.0
         self._controller_clean = True  # the next controller step starts from a clean state
         self._param_queue: deque[tuple[int, tuple[str, int]]] = deque()
         self._gcs_heard: float | None = None  # monotonic s of the last GCS HEARTBEAT
@@ -327,6 +327,8 @@ class VesselAutopilot:
                 self._refuse(f"interval of message {request.message_id} (not a stream)")
                 result = mavlink.MAV_RESULT_DENIED
             self.ground.send_to(reply.command_ack(request.command, result), addr)
+        elif isinstance(request, DataStreamRequest):
+            self.streams.set_group_rate(request.stream_id, request.rate_hz, request.start)
         elif isinstance(request, TimeRequest):
             self.ground.send_to(self._time_answer(request.message), addr)
         elif isinstance(request, ArmRequest):
@@ -409,7 +411,8 @@ class VesselAutopilot:
                 self._say(f"guided to N {north:.1f} E {east:.1f} m", mavlink.MAV_SEVERITY_INFO)
         elif isinstance(request, SpeedRequest):
             self.tasking.change_speed(request.speed)
-            self._retask()
+            if not self.tasking.done:  # a finished task stays finished: the speed is for the next
+                self._retask()
             self._say(f"speed {self.tasking.speed:.2f} m/s", mavlink.MAV_SEVERITY_INFO)
         elif self.mission.set_current(request.seq):
             if self.mode == Mode.LEADER_PATH:
@@ -529,16 +532,10 @@ class VesselAutopilot:
         self._ground_failsafe(now)
         self._mission_result(self.mission.tick(now))
         due = self.streams.due(now)
-        named = now - self._last_telemetry >= self.config.telemetry_period_s
-        if named:
-            self._last_telemetry = now
-        telemetry = self._telemetry() if due or named else None
+        telemetry = self._telemetry() if due else None
         for message_id in sorted(due):
             for data in self._stream(message_id, telemetry):
                 self.ground.send(data)
-        if named and telemetry is not None:
-            for data in telemetry.get(mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT, []):
-                self.ground.send(self.interface.pack(data))
 
     def _telemetry(self) -> dict[int, list[mavlink.MAVLink_message]] | None:
         """The position messages and the follower's values now (None: no state yet)."""

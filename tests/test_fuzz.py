@@ -141,8 +141,63 @@ def request_edges() -> list[bytes]:
         for mode in (0.0, 4.0, 6.0, 10.0, 14.0, *odd):
             out.append(c.command_long_encode(0, 1, set_mode, 0, base, mode, 0, 0, 0, 0, 0).pack(c))
     for base in (0, 1, 129, 255):
-        for mode in (0, 4, 6, 10, 14, 2**32 - 1):
+        for mode in (0, 4, 6, 10, 11, 14, 15, 2**32 - 1):
             out.append(c.set_mode_encode(0, base, mode).pack(c))
+    return out + mission_edges(c, odd)
+
+
+def mission_edges(c: mavlink.MAVLink, odd: Sequence[float]) -> list[bytes]:
+    """The edges of the mission, guided and speed requests: counts 0, 1 and 65535, items
+    and targets at and beyond the globe's edges, NaN and ±inf, speeds and intervals out
+    of range, current items at and past the ends."""
+    out = []
+    frame = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+    wp, speed = mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_CMD_DO_CHANGE_SPEED
+    coords = (0, 634400000, 900000001, -900000001, 2**31 - 1, -(2**31))
+    for kind in (0, 1, 2, 255):
+        for n in (0, 1, 2, 65535):
+            out.append(c.mission_count_encode(0, 1, n, kind).pack(c))
+        out.append(c.mission_request_list_encode(0, 1, kind).pack(c))
+        out.append(c.mission_clear_all_encode(0, 1, kind).pack(c))
+    for seq in (0, 1, 65535):
+        for x in coords:
+            for current in (0, 1, 2, 3):
+                item = (0, 1, seq, frame, wp, current, 1, 0, odd[seq % len(odd)], 0, 0, x, x, 0)
+                out.append(c.mission_item_int_encode(*item).pack(c))
+        for v in odd:
+            out.append(
+                c.mission_item_encode(0, 1, seq, frame, wp, 2, 1, 0, 0, 0, 0, v, v, 0).pack(c)
+            )
+            out.append(
+                c.mission_item_int_encode(0, 1, seq, 2, speed, 0, 1, 0, v, 0, 0, 0, 0, 0).pack(c)
+            )
+        out.append(c.mission_request_int_encode(0, 1, seq, 0).pack(c))
+        out.append(c.mission_set_current_encode(0, 1, seq).pack(c))
+    for v in (*odd, -2.0, 0.0, 1e-9, 1.0000001):
+        out.append(c.command_long_encode(0, 1, speed, 0, 1, v, -1, 0, 0, 0, 0).pack(c))
+        for cmd in (mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAV_CMD_DO_SET_MISSION_CURRENT):
+            out.append(c.command_long_encode(0, 1, cmd, 0, v, 0, 0, 0, 0, 0, 0).pack(c))
+        interval = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+        out.append(c.command_long_encode(0, 1, interval, 0, 33, v, 0, 0, 0, 0, 0).pack(c))
+        reposition = mavlink.MAV_CMD_DO_REPOSITION
+        out.append(c.command_long_encode(0, 1, reposition, 0, -1, 1, 0, 0, v, v, 0).pack(c))
+        mask = 0b110111111000
+        out.append(
+            c.set_position_target_local_ned_encode(
+                0, 0, 1, 1, mask, v, v, 0, 0, 0, 0, 0, 0, 0, 0, 0
+            ).pack(c)
+        )
+    for x in coords:
+        out.append(
+            c.command_int_encode(
+                0, 1, 5, mavlink.MAV_CMD_DO_REPOSITION, 0, 0, -1, 1, 0, 0, x, x, 0
+            ).pack(c)
+        )
+        out.append(
+            c.set_position_target_global_int_encode(
+                0, 0, 1, 6, 0b110111111000, x, x, 0, 0, 0, 0, 0, 0, 0, 0, 0
+            ).pack(c)
+        )
     return out
 
 

@@ -15,10 +15,10 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
+from sitl_helpers import HOST, MavProxy, SitlStack, port_plan, sitl_command
 
 from autopilot.geo import GeoOrigin
 from autopilot.modes import Mode
-from tests.sitl_helpers import HOST, SitlStack, port_plan, sitl_command
 
 mavlink = mavutil.mavlink
 LEADER, FOLLOWER = 5, 1
@@ -300,4 +300,150 @@ def test_mavsdk_health_modes_mission_hold_and_rtl(tmp_path: Path, record_propert
         assert Telemetry(follower).flight_mode() == FlightMode.FOLLOW_ME
     finally:
         sdk.destroy()
+        sitl.stop()
+
+
+class TlogTail:
+    """MAVProxy's tlog (it flushes it at every loop), read as it grows: each call to
+    `poll` parses only what was appended since the last one."""
+
+    def __init__(self, state_dir: Path) -> None:
+        self.state_dir = state_dir
+        self.log = None
+        self.messages: list[mavlink.MAVLink_message] = []
+
+    def poll(self) -> list[mavlink.MAVLink_message]:
+        if self.log is None:
+            paths = sorted(self.state_dir.rglob("mav.tlog"))
+            if not paths:
+                return self.messages
+            self.log = mavutil.mavlink_connection(str(paths[0]), dialect="common")
+        while (m := self.log.recv_match()) is not None:
+            self.messages.append(m)
+        return self.messages
+
+    def wait(
+        self, cond: Callable[[mavlink.MAVLink_message], bool], timeout_s: float, what: str
+    ) -> mavlink.MAVLink_message:
+        seen = 0
+
+        def found() -> mavlink.MAVLink_message | None:
+            nonlocal seen
+            new = self.poll()[seen:]
+            seen += len(new)
+            return next((m for m in new if cond(m)), None)
+
+        return _until(found, timeout_s, what)  # type: ignore[return-value]
+
+    def close(self) -> None:
+        if self.log is not None:
+            self.log.close()
+
+
+def _still_near(north: float, east: float, radius_m: float) -> Callable[..., bool]:
+    def cond(m: mavlink.MAVLink_message) -> bool:
+        return (
+            m.get_type() == "LOCAL_POSITION_NED"
+            and m.get_srcSystem() == LEADER
+            and math.hypot(m.vx, m.vy) < 0.05
+            and math.hypot(m.x - north, m.y - east) < radius_m
+        )
+
+    return cond
+
+
+@pytest.mark.e2e
+@pytest.mark.timeout(1800)
+@pytest.mark.usefixtures("warm_jit_cache")
+def test_mavproxy_flies_a_mission_guided_and_setspeed(tmp_path: Path, record_property):
+    ports = port_plan(5)
+    cmd = sitl_command(
+        tmp_path / "run", 3000.0, ports, "--realtime", "--speed", "3", "--user-arms",
+        "--user-gcs", f"{HOST}:{ports.spare}",
+    )  # fmt: skip
+    plan = tmp_path / "five.waypoints"  # what MAVProxy's `wp save` writes: line 0 is home
+    lines = ["QGC WPL 110"]
+    for seq, (north, east) in enumerate(((4.0, 0.0), *WAYPOINTS_NE)):
+        lat, lon = ORIGIN.to_latlon(north, east)
+        lines.append(f"{seq}\t{int(seq == 0)}\t3\t16\t0\t0\t0\t0\t{lat:.8f}\t{lon:.8f}\t0\t1")
+    plan.write_text("\n".join(lines) + "\n")
+    state = tmp_path / "mavproxy"
+    sitl = SitlStack(tmp_path / "logs")
+    mavproxy = None
+    tlog = TlogTail(state)
+    try:
+        sitl.start("sitl", "vehicle_sim.launch", cmd[3:])
+        mavproxy = MavProxy(f"udpin:{HOST}:{ports.spare}", state)
+        for vid in FLEET:
+            mavproxy.wait(f"Detected vehicle {vid}:1", 90.0)
+        at = mavproxy.send(f"vehicle {LEADER}")
+        mavproxy.send("mode HOLD")
+        mavproxy.wait("Mode HOLD", after=at)
+        at = mavproxy.send(f"wp load {plan}")
+        mavproxy.wait("Sent all 6 waypoints", 30.0, after=at)
+        for vid in FLEET:  # the user arms every vessel (--user-arms)
+            at = mavproxy.send(f"vehicle {vid}")
+            mavproxy.send("arm throttle")
+            mavproxy.wait("COMPONENT_ARM_DISARM: ACCEPTED", after=at)
+        mavproxy.send(f"vehicle {LEADER}")
+        at = mavproxy.send("mode AUTO")
+        mavproxy.wait("Mode AUTO", after=at)
+
+        def reached(seq: int) -> Callable[[mavlink.MAVLink_message], bool]:
+            return lambda m: m.get_type() == "MISSION_ITEM_REACHED" and m.seq == seq
+
+        last = tlog.wait(reached(5), 900.0, "MISSION_ITEM_REACHED 5 in the tlog")
+        log = tlog.poll()
+        order = [m.seq for m in log if m.get_type() == "MISSION_ITEM_REACHED"]
+        assert order == [1, 2, 3, 4, 5]
+        first = next(m for m in log if reached(1)(m))
+        # the followers through the mission: FORMATION, and their range error
+        during = [
+            abs(m.value)
+            for m in log
+            if m.get_type() == "NAMED_VALUE_FLOAT"
+            and m.name == "rho_err"
+            and first._timestamp <= m._timestamp <= last._timestamp
+        ]
+        assert len(during) > 20
+        during.sort()
+        median, p95 = during[len(during) // 2], during[int(0.95 * len(during))]
+        record_property(
+            "followers_rho_err_m", f"median {median:.2f} p95 {p95:.2f} max {during[-1]:.2f}"
+        )
+        # the formation holds through the mission (measured: median 0.27-0.28 m per follower,
+        # peaks to 1-3.6 m in the turns, where (19)'s error is the leader's turn over k_s)
+        assert median < 0.5, f"followers' |ρ − ρ_d|: median {median:.2f} m, p95 {p95:.2f} m"
+        modes = {
+            m.custom_mode
+            for m in log
+            if m.get_type() == "HEARTBEAT"
+            and m.get_srcSystem() in (1, 2, 3, 4)
+            and first._timestamp <= m._timestamp <= last._timestamp
+        }
+        assert modes == {Mode.FORMATION}
+        tlog.wait(_still_near(*WAYPOINTS_NE[-1], 3.0), 300.0, "stopped at the last waypoint")
+
+        # setspeed, then GUIDED to a point: there at the new speed, and stopped
+        at = mavproxy.send("setspeed 0.45")
+        mavproxy.wait("ACCEPTED", after=at)
+        at = mavproxy.send("mode GUIDED")
+        mavproxy.wait("Mode GUIDED", after=at)
+        target = (32.0, 6.0)
+        lat, lon = ORIGIN.to_latlon(*target)
+        mavproxy.send(f"guided {lat:.8f} {lon:.8f} 0")
+        tlog.wait(
+            lambda m: (
+                m.get_type() == "LOCAL_POSITION_NED"
+                and m.get_srcSystem() == LEADER
+                and math.hypot(m.vx, m.vy) > 0.38
+            ),
+            300.0,
+            "the leader at the new speed",
+        )
+        tlog.wait(_still_near(*target, 3.0), 300.0, "stopped at the guided target")
+    finally:
+        tlog.close()
+        if mavproxy is not None:
+            mavproxy.close()
         sitl.stop()

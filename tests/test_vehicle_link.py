@@ -5,15 +5,12 @@ from __future__ import annotations
 
 import math
 import socket
-import subprocess
-import sys
-import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import pytest
-from sitl_helpers import SitlStack, port_plan
+from sitl_helpers import MavProxy, SitlStack, port_plan
 
 from autopilot.modes import Mode
 from vehicle_sim.sitl_protocol import mavlink, new_codec, parse_datagram
@@ -345,60 +342,6 @@ def _range_m(gcs: GroundStation) -> float:
     a = gcs.wait_type(LEADER, "LOCAL_POSITION_NED")
     b = gcs.wait_type(FOLLOWER, "LOCAL_POSITION_NED")
     return math.hypot(a.x - b.x, a.y - b.y)
-
-
-class MavProxy:
-    """MAVProxy, headless: commands on its standard input, its output collected."""
-
-    def __init__(self, master: str, state_dir: Path) -> None:
-        exe = Path(sys.executable).with_name("mavproxy.py")  # the test extra installs it
-        assert exe.exists(), "MAVProxy is not installed (pip install '.[test]')"
-        state_dir.mkdir(parents=True, exist_ok=True)
-        self.proc = subprocess.Popen(
-            [
-                sys.executable,
-                str(exe),
-                f"--master={master}",
-                "--state-basedir",
-                str(state_dir),
-                "--cmd=set param_ftp 0",
-            ],
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-            bufsize=1,
-            cwd=state_dir,
-        )
-        self.lines: list[str] = []
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.lines.append(line.rstrip())
-
-    def send(self, command: str) -> int:
-        """Type a command; the number of output lines before it (for `wait`)."""
-        assert self.proc.stdin is not None
-        mark = len(self.lines)
-        self.proc.stdin.write(command + "\n")
-        self.proc.stdin.flush()
-        return mark
-
-    def wait(self, text: str, timeout_s: float = 20.0, after: int = 0) -> str:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            for line in self.lines[after:]:
-                if text in line:
-                    return line
-            time.sleep(0.05)
-        tail = "\n".join(self.lines[-30:])
-        raise AssertionError(f"MAVProxy never printed {text!r}; its last lines:\n{tail}")
-
-    def close(self) -> None:
-        self.proc.kill()
-        self.proc.wait(10)
 
 
 def test_mavproxy_detects_arms_commands_and_sets_parameters(tmp_path: Path, sitl_stack: SitlStack):
