@@ -24,17 +24,21 @@ from numba import njit
 
 from autopilot.formation_controller import FormationController, FormationOutput, FormationState
 from autopilot.gains import FormationGains, LeaderGains
-from autopilot.leader import LeaderAutopilot, LeaderOutput, LeaderState, Path, PathGeometry
-from autopilot.los import los_measurement, wrap
-from vehicle_sim.errors import ConfigError
-from vehicle_sim.model import ActuatorLimits, FloatArray
-from vehicle_sim.scenario import ControllerKind, Scenario, VesselSpec
+from autopilot.leader import LeaderAutopilot, LeaderOutput, LeaderState, PathGeometry
+from vehicle_sim.base.arrays import FloatArray
+from vehicle_sim.base.errors import ConfigError
+from vehicle_sim.plant.los import los_measurement, wrap
+from vehicle_sim.plant.model import ActuatorLimits
+from vehicle_sim.plant.paths import Path
+from vehicle_sim.plant.scenario import ControllerKind, Scenario, VesselSpec
 
 _NO_NOISE = np.zeros((0, 2))  # s_noise when there is none (empty: never written)
 
 
 @dataclass(frozen=True)
 class FleetStep:
+    """What one control step of the fleet gives: the commands and what they were computed from."""
+
     tau: FloatArray  # (N, 2) for the vessels in `FleetControl.vessels` order
     followers: FormationOutput | None
     s: FloatArray  # (F, 2) the LOS measurement used
@@ -109,7 +113,7 @@ class FleetControl:
                 [v.controller is ControllerKind.NN_DSC_OBSERVER for v in self.followers],
                 dtype=bool,
             ),
-            row_gains=[g for vessels, g in copies for v in vessels if v.is_follower],
+            row_gains=self._row_gains([(vessels, g) for vessels, g in copies]),
         )
         paths = [v.path for v in self.leaders if v.path is not None]
         if len(paths) != len(self.leaders):
@@ -127,6 +131,17 @@ class FleetControl:
         self.formation_state: FormationState | None = None
         self.leader_states: list[LeaderState] = self._initial_leader_states()
         self.last_leader_outputs: list[LeaderOutput] = []
+
+    def _row_gains(
+        self, copies: Sequence[tuple[tuple[VesselSpec, ...], FormationGains]]
+    ) -> list[FormationGains]:
+        """Every follower's gains: `for_chained()` for one whose leader is a follower (S3)."""
+        return [
+            g.for_chained() if self.scenario.vessel(v.leader).is_follower else g
+            for vessels, g in copies
+            for v in vessels
+            if v.leader is not None
+        ]
 
     def _initial_leader_states(self) -> list[LeaderState]:
         """One LeaderState (of one row) per leader, in `leaders` order."""
@@ -200,7 +215,12 @@ class FleetControl:
             )
         old = self.formation
         self.formation = FormationController(
-            gains, old.limits, old.model, old.model_based, old.observer
+            gains,
+            old.limits,
+            old.model,
+            old.model_based,
+            old.observer,
+            self._row_gains([(self.followers, gains)]),
         )
 
     def set_limits(self, limits: ActuatorLimits) -> None:

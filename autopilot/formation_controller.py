@@ -22,6 +22,19 @@ the leader's motion (unknown):
 with λ − λ̂ wrapped to [−π, π). ψ̄ and ū follow from ω̄ by (21)-(22) with λ̂ for λ,
 and ϱ̂ of (20) is not adapted (it stays at ϱ̂(0) = 0).
 
+The `default` preset adds, for every law (README, "Formation robustness"; all off in
+`paper`, which is the law as printed):
+
+    (S1) k_s → κ k_s, κ = sat_[κmin, κmax](c ‖Δ̂_L‖/U_ref)     speed scheduling
+    (S2) ψ̄ = ψ_d + w·(ψ̄ of (21) − ψ_d), w = sat_[0,1]((‖ω̄‖ − ε)/Δε)   heading ramp
+    (S3) a follower whose leader is a follower: c = min(η, c_chain), its own L1, L2, and
+         (19) − Δ̂_L                                             string stability
+    (S4) c = η = min(1, z/z_ref), z = U/|v/r| of the hull; (19) − Δ̂_L if η < 1
+    (S5) (19) on ŝ instead of s                                   measurement noise
+
+so the observer (O1)-(O2) runs for every follower of that preset (only (O4) followers
+report Δ̂ in FormationOutput).
+
 The step is one compiled (numba) kernel, a loop over followers, so that F = 1
 costs microseconds, not the per-call overhead of dozens of small array operations.
 Gains are per follower (one row of a structured array each): the followers of the runs
@@ -39,8 +52,15 @@ import numpy as np
 from numba import njit
 
 from autopilot.gains import FormationGains
-from autopilot.los import wrap
-from vehicle_sim.model import ActuatorLimits, FloatArray, ModelParams, VesselModel, hull_force
+from vehicle_sim.base.arrays import FloatArray, IntArray
+from vehicle_sim.plant.los import wrap
+from vehicle_sim.plant.model import (
+    ActuatorLimits,
+    ModelParams,
+    VesselModel,
+    hull_force,
+    sway_zero_rad_s,
+)
 
 XI_DIM = 8  # ξ = [u, v, r, u_e, r_e, u̇_d, ṙ_d, 1] of (38)
 
@@ -72,10 +92,17 @@ class _Gains(NamedTuple):
     reverse_surge: bool
     reverse_max: float
     deadband: float
+    ramp: float  # (S2), m/s
+    feedforward: bool  # (S3): (19) − Δ̂_L
+    on_s_hat: bool  # (S5): (19) on the observer's ŝ
     l1_1: float  # L1 of (O1), 1/s
     l1_2: float
     l2_1: float  # L2 of (O2), 1/s²
     l2_2: float
+    schedule_ref: float  # U_ref of (S1), m/s; 0: k_s not scheduled
+    k_s_scale: float  # min(η, chain_k_s_scale) of (S3)-(S4)
+    kappa_min: float  # the range of κ of (S1)
+    kappa_max: float
     tau_u_min: float
     tau_u_max: float
     tau_r_max: float
@@ -92,7 +119,20 @@ _GAIN_ROW = np.dtype(
 )
 
 
+def hull_scale(gains: FormationGains, model: VesselModel) -> float:
+    """η of (S4): min(1, z/z_ref) for the hull's right-half-plane zero z; 1 when off."""
+    if gains.hull_zero_ref_rad_s <= 0:
+        return 1.0
+    speed = gains.speed_schedule_ref_m_s or 0.3
+    return min(1.0, sway_zero_rad_s(model, speed, 0.2) / gains.hull_zero_ref_rad_s)
+
+
 def _kernel_gains(gains: FormationGains, limits: ActuatorLimits, model: VesselModel) -> _Gains:
+    # (S4) the hull's η and (S3) a chained follower's scale: k_s·min(η, chain_k_s_scale)
+    scale = min(hull_scale(gains, model), gains.chain_k_s_scale if gains.chained else 1.0)
+    eso_l1, eso_l2 = (
+        (gains.chain_eso_l1, gains.chain_eso_l2) if gains.chained else (gains.eso_l1, gains.eso_l2)
+    )
     return _Gains(
         c=gains.command_filter_c,
         k_s1=gains.k_s[0],
@@ -117,10 +157,17 @@ def _kernel_gains(gains: FormationGains, limits: ActuatorLimits, model: VesselMo
         reverse_surge=gains.reverse_surge,
         reverse_max=gains.reverse_surge_max_m_s,
         deadband=gains.omega_deadband_m_s,
-        l1_1=gains.eso_l1[0],
-        l1_2=gains.eso_l1[1],
-        l2_1=gains.eso_l2[0],
-        l2_2=gains.eso_l2[1],
+        ramp=gains.omega_ramp_m_s,
+        feedforward=scale < 1.0 and gains.chain_feedforward,
+        on_s_hat=gains.law_19_on_s_hat,
+        l1_1=eso_l1[0],
+        l1_2=eso_l1[1],
+        l2_1=eso_l2[0],
+        l2_2=eso_l2[1],
+        schedule_ref=gains.speed_schedule_ref_m_s,
+        k_s_scale=scale,
+        kappa_min=gains.speed_schedule_range[0],
+        kappa_max=gains.speed_schedule_range[1],
         tau_u_min=limits.surge_force_min_n,
         tau_u_max=limits.surge_force_max_n,
         tau_r_max=limits.yaw_moment_max_nm,
@@ -184,6 +231,16 @@ class FormationOutput:
 
 
 @njit(cache=True)
+def _kappa(g: _Gains, delta_l_hat: FloatArray) -> float:
+    """κ of (S1), with the scale of (S3)-(S4): (‖Δ̂_L‖/U_ref)·scale, clipped (the scale alone
+    if (S1) is off)."""
+    if g.schedule_ref <= 0.0:
+        return g.k_s_scale
+    speed = math.hypot(delta_l_hat[0], delta_l_hat[1])
+    return min(max(speed / g.schedule_ref * g.k_s_scale, g.kappa_min), g.kappa_max)
+
+
+@njit(cache=True)
 def _virtual(
     g: _Gains,
     rho: float,
@@ -197,24 +254,29 @@ def _virtual(
 ) -> tuple[float, float, float, float, float, float, float, float]:
     """Kinematic step of one follower: (15), (19)-(22), or (O4) in place of (19)-(20).
 
-    [ρ, λ] is the measured s for (19) and the observer's ŝ for (O4).
+    [ρ, λ] is the measured s for (19) and the observer's ŝ for (O4); k_s is κ·k_s of (S1).
     Returns s_e (2), ṡ_d (2), the derivative of ϱ̂ (2), ψ̄ and ū.
     """
+    kappa = _kappa(g, delta_l_hat)
+    k_s1, k_s2 = kappa * g.k_s1, kappa * g.k_s2
     se0 = rho - s_d[0]  # (15)
     se1 = wrap(lam - s_d[1])
     sd_dot0 = g.c * (s_c[0] - s_d[0])  # ṡ_d of s_d = c/(s + c)·s_c
     sd_dot1 = g.c * wrap(s_c[1] - s_d[1])
     if observer:
         # (O4): ω̄ = B̂⁻¹(ṡ_d − k_s ŝ_e) − Δ̂_L, B̂⁻¹ = diag(−1, −ρ̂); ϱ̂ stays at ϱ̂(0) = 0
-        w0 = -(sd_dot0 - g.k_s1 * se0) - delta_l_hat[0]
-        w1 = -rho * (sd_dot1 - g.k_s2 * se1) - delta_l_hat[1]
+        w0 = -(sd_dot0 - k_s1 * se0) - delta_l_hat[0]
+        w1 = -rho * (sd_dot1 - k_s2 * se1) - delta_l_hat[1]
         vr_dot0 = vr_dot1 = 0.0
     else:
         seb0, seb1 = -se0, -se1 / rho  # s_eᵀB = Bᵀs_e, B = diag(−1, −1/ρ) of (12)
         y0, y1 = math.tanh(seb0 / g.delta1), math.tanh(seb1 / g.delta2)  # Y1 of (17)
-        # (19): ω̄ = B⁻¹(ṡ_d − k_s s_e) − Y1 ϱ̂, with B⁻¹ = diag(−1, −ρ)
-        w0 = -(sd_dot0 - g.k_s1 * se0) - y0 * varrho_hat[0]
-        w1 = -rho * (sd_dot1 - g.k_s2 * se1) - y1 * varrho_hat[1]
+        # (19): ω̄ = B⁻¹(ṡ_d − k_s s_e) − Y1 ϱ̂, with B⁻¹ = diag(−1, −ρ); (S3): − Δ̂_L
+        w0 = -(sd_dot0 - k_s1 * se0) - y0 * varrho_hat[0]
+        w1 = -rho * (sd_dot1 - k_s2 * se1) - y1 * varrho_hat[1]
+        if g.feedforward:
+            w0 -= delta_l_hat[0]
+            w1 -= delta_l_hat[1]
         # (20): ϱ̂' = Γ_ϱ[Y1 Bᵀ s_e − k_ϱ ϱ̂]
         vr_dot0 = g.gamma_varrho * (y0 * seb0 - g.k_varrho * varrho_hat[0])
         vr_dot1 = g.gamma_varrho * (y1 * seb1 - g.k_varrho * varrho_hat[1])
@@ -222,8 +284,13 @@ def _virtual(
     offset = wrap(lam + math.atan2(w1, w0) - psi_ref)
     if g.reverse_surge and abs(offset) > 0.5 * math.pi and math.hypot(w0, w1) < g.reverse_max:
         offset -= math.copysign(math.pi, offset)  # the other root of (21)-(22): ū < 0
-    if math.hypot(w0, w1) < g.deadband:
+    # below the deadband the heading of ω̄ is meaningless: ψ̄ holds ψ_d; (S2) between it and
+    # deadband + ramp the heading offset is scaled down linearly
+    speed = math.hypot(w0, w1)
+    if speed < g.deadband:
         offset = 0.0
+    elif speed < g.deadband + g.ramp:
+        offset *= (speed - g.deadband) / g.ramp
     psi_bar = psi_ref + offset
     u_bar = math.cos(psi_bar - lam) * w0 + math.sin(psi_bar - lam) * w1  # (22)
     return se0, se1, sd_dot0, sd_dot1, vr_dot0, vr_dot1, psi_bar, u_bar
@@ -319,8 +386,8 @@ def formation_kernel(
     z, sig, sigp = np.empty(neurons), np.empty(neurons), np.empty(neurons)
     for f in range(n):
         g = gains[f]
-        # (O4) runs on the observer's ŝ, (19) on the measured s
-        obs = s_hat[f] if observer[f] else s[f]
+        # (O4) runs on the observer's ŝ, (19) on the measured s, or on ŝ with (S5)
+        obs = s_hat[f] if observer[f] or g.on_s_hat else s[f]
         se0, se1, sdd0, sdd1, vrd0, vrd1, psi_bar, u_bar = _virtual(
             g,
             obs[0],
@@ -387,10 +454,12 @@ def formation_kernel(
         s_d_n[f, 1] = s_d[f, 1] + dt * sdd1
         varrho_n[f, 0] = varrho_hat[f, 0] + dt * vrd0
         varrho_n[f, 1] = varrho_hat[f, 1] + dt * vrd1
-        if observer[f]:
-            shd0, shd1, dld0, dld1, delta_hat[f, 0], delta_hat[f, 1] = _eso(
+        if observer[f] or g.schedule_ref > 0.0 or g.feedforward or g.on_s_hat:  # (S1), (S3), (S5)
+            shd0, shd1, dld0, dld1, dh0, dh1 = _eso(
                 g, s[f, 0], s[f, 1], psi[f], u, v, s_hat[f], delta_l_hat[f]
             )
+            if observer[f]:
+                delta_hat[f, 0], delta_hat[f, 1] = dh0, dh1
             s_hat_n[f, 0] = s_hat[f, 0] + dt * shd0
             s_hat_n[f, 1] = wrap(s_hat[f, 1] + dt * shd1)
             delta_l_n[f, 0] = delta_l_hat[f, 0] + dt * dld0
@@ -457,7 +526,7 @@ class FormationController:
         nu: FloatArray,
         s: FloatArray,
         s_c: FloatArray,
-        vessel_ids: FloatArray,
+        vessel_ids: IntArray,
     ) -> FormationState:
         """Start in the measured geometry, filters at their first virtual controls.
 

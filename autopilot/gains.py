@@ -6,14 +6,17 @@ ours and documented here and in the README. `default` is the shipped tuning.
 
 from __future__ import annotations
 
+import argparse
 import math
 from dataclasses import dataclass, fields, replace
 
-from vehicle_sim.errors import ConfigError
+from vehicle_sim.base.errors import ConfigError
 
 
 @dataclass(frozen=True)
 class FormationGains:
+    """The gains of the follower laws (19)-(44), (54) and (O1)-(O4); presets `PAPER`, `DEFAULT`."""
+
     # Command filter s_d = c/(s + c)·s_c (Section V).
     command_filter_c: float
     # Kinematic law (19) and adaptive law (20).
@@ -54,6 +57,32 @@ class FormationGains:
     # rad/s (README, "Beyond the paper: nn-dsc-observer": faster buys little, costs noise).
     eso_l1: tuple[float, float] = (2.0, 2.0)
     eso_l2: tuple[float, float] = (1.0, 1.0)
+    # (S2) (beyond the paper): above omega_deadband_m_s, the heading offset ψ̄ − ψ_d of (21)
+    # is scaled by (‖ω̄‖ − deadband)/ramp until ‖ω̄‖ = deadband + ramp (m/s; 0: no ramp).
+    omega_ramp_m_s: float = 0.0
+    # Speed scheduling (S1) of k_s (beyond the paper): k_s·κ, κ = ‖Δ̂_L‖/U_ref clipped to
+    # speed_schedule_range, Δ̂_L the leader's velocity estimated by the observer (O1)-(O2)
+    # (which then runs for every law). U_ref = 0: off, k_s as it is (the `paper` preset).
+    speed_schedule_ref_m_s: float = 0.0
+    speed_schedule_range: tuple[float, float] = (1.0, 1.0)
+    # String-stable treatment (S3) of a chained follower, one whose leader is itself a
+    # follower (beyond the paper; `for_chained` sets `chained`): k_s·min(η, chain_k_s_scale)
+    # (η of (S4)), the observer (O1)-(O2) on chain_eso_l1, chain_eso_l2. With
+    # chain_feedforward, a follower whose k_s is lowered by (S3) or (S4) feeds −Δ̂_L forward
+    # in (19), as (O4) does.
+    chain_k_s_scale: float = 1.0
+    chain_eso_l1: tuple[float, float] = (2.0, 2.0)
+    chain_eso_l2: tuple[float, float] = (1.0, 1.0)
+    chain_feedforward: bool = False
+    chained: bool = False
+    # Hull scaling (S4) (beyond the paper): k_s·η, η = min(1, z/z_ref), z the right-half-plane
+    # zero U/|v/r| of the scenario's hull in a steady turn at U = speed_schedule_ref_m_s
+    # (0.3 m/s if that is 0) and r = 0.2 rad/s (`vehicle_sim.plant.model.sway_zero_rad_s`);
+    # z_ref = hull_zero_ref_rad_s (0: off).
+    hull_zero_ref_rad_s: float = 0.0
+    # (S5) (beyond the paper): the law (19) runs on the observer's ŝ of (O1) instead of the
+    # measured s, as (O4) does: measurement noise then does not enter ψ̄ one for one.
+    law_19_on_s_hat: bool = False
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -73,8 +102,14 @@ class FormationGains:
             raise ConfigError("gains delta and pch_inertia must be positive")
         if min(self.eso_l1) <= 0 or min(self.eso_l2) <= 0:
             raise ConfigError("gains eso_l1 and eso_l2 must be positive (a Hurwitz observer)")
+        if not 0 < self.speed_schedule_range[0] <= self.speed_schedule_range[1]:
+            raise ConfigError("gain speed_schedule_range needs 0 < min <= max")
         if self.hidden_neurons < 1:
             raise ConfigError("gain hidden_neurons must be at least 1")
+
+    def for_chained(self) -> FormationGains:
+        """The gains of a follower whose leader is a follower, (S3)."""
+        return replace(self, chained=True)
 
     def with_values(self, **values: object) -> FormationGains:
         """A copy with some values changed (validated); unknown names are a ConfigError."""
@@ -113,23 +148,39 @@ PAPER = FormationGains(
 DEFAULT = replace(
     PAPER,
     k_s=(1.0, 1.0),
-    gamma1_s=0.03,
+    delta=(3.0, 3.0),
+    gamma1_s=0.15,
     k_w=0.02,
     k_v=0.02,
     v_init_std=0.1,
     reverse_surge=True,
     reverse_surge_max_m_s=1.0,
-    omega_deadband_m_s=0.02,
+    omega_deadband_m_s=0.05,
+    omega_ramp_m_s=0.05,
+    speed_schedule_ref_m_s=0.3,
+    speed_schedule_range=(0.2, 2.0),
+    chain_k_s_scale=0.45,
+    chain_eso_l1=(2.0, 2.0),
+    chain_eso_l2=(0.1, 0.1),
+    chain_feedforward=True,
+    hull_zero_ref_rad_s=0.65,
+    law_19_on_s_hat=True,
 )
 
 PRESETS: dict[str, FormationGains] = {"paper": PAPER, "default": DEFAULT}
 
 
 def gains_by_name(name: str) -> FormationGains:
+    """The preset called `name` ("default" or "paper"); an unknown name is a ConfigError."""
     try:
         return PRESETS[name]
     except KeyError:
         raise ConfigError(f"unknown gain preset {name!r} (known: {', '.join(PRESETS)})") from None
+
+
+def add_gains_option(p: argparse.ArgumentParser) -> None:
+    """--gains: the preset of every follower's law (the console scripts that run a law)."""
+    p.add_argument("--gains", default="default", choices=sorted(PRESETS), help="(default)")
 
 
 @dataclass(frozen=True)
@@ -142,4 +193,6 @@ class LeaderGains:
     heading_kp: float = 4.0  # N·m per rad
     heading_kd: float = 6.0  # N·m per rad/s
     heading_ki: float = 0.3  # N·m per rad·s
-    stop_gain_per_s: float = 0.15  # a path that stops: speed ≤ this × the distance left
+    # PathEnd.STOP: speed reference k_stop·(distance to the last waypoint), 1/s (a leader
+    # arriving at 0.3 m/s brakes over the last 1.5 m)
+    stop_gain_1_s: float = 0.2

@@ -8,11 +8,12 @@ its path) and is a curve c(a) in NED, a being the path parameter; the leader tra
 the closest point by one Gauss-Newton step per control step and steers to
 ψ_ref = χ(a) − atan(e/Δ), e its cross-track error to starboard, Δ the lookahead.
 
-A waypoint path may give each leg its own speed and end with a stop: the speed
-reference is then min(U_leg, g·(distance left)), g = `LeaderGains.stop_gain_per_s`,
-and 0 beyond the last waypoint, so the leader comes to rest there and stays (the
-ground station's missions, guided targets and RTL are such paths, built at run time
-from where the leader is: `autopilot.tasking`).
+The speed reference is the path's speed, or on a waypoint path the speed of the leg the
+closest point lies on. A waypoint path ends either straight on (`PathEnd.CONTINUE`: the
+last leg extended, at its speed) or at rest at the last waypoint (`PathEnd.STOP`): the
+speed reference becomes min(U_leg, k_stop·d), d the along-path distance still to go
+(negative past the last waypoint), so the leader brakes over the last U_leg/k_stop metres
+and then holds the point against the disturbance.
 """
 
 from __future__ import annotations
@@ -26,51 +27,10 @@ import numpy as np
 from numba import njit
 
 from autopilot.gains import LeaderGains
-from autopilot.los import wrap
-from vehicle_sim.model import ActuatorLimits, FloatArray, VesselModel, damping
-
-
-@dataclass(frozen=True)
-class LinePath:
-    """Straight line along the initial heading."""
-
-    speed_m_s: float
-
-
-@dataclass(frozen=True)
-class SinePath:
-    """Sinusoid about the initial heading: offset A·sin(2π·a/λ) to starboard."""
-
-    speed_m_s: float
-    amplitude_m: float
-    wavelength_m: float
-
-
-@dataclass(frozen=True)
-class CirclePath:
-    """Circle tangent to the initial heading; clockwise (turning to starboard) if radius > 0."""
-
-    speed_m_s: float
-    radius_m: float
-
-
-@dataclass(frozen=True)
-class WaypointPath:
-    """Polyline from the start position through NED waypoints, then straight on (or,
-    with `stop_at_end`, a stop at the last waypoint). `leg_speeds_m_s`, one per leg
-    (the leg ending at waypoint j has speed j), or empty: `speed_m_s` on every leg."""
-
-    speed_m_s: float
-    waypoints_ne: tuple[tuple[float, float], ...]
-    leg_speeds_m_s: tuple[float, ...] = ()
-    stop_at_end: bool = False
-
-    def __post_init__(self) -> None:
-        if self.leg_speeds_m_s and len(self.leg_speeds_m_s) != len(self.waypoints_ne):
-            raise ValueError("leg_speeds_m_s needs one speed per waypoint")
-
-
-Path = LinePath | SinePath | CirclePath | WaypointPath
+from vehicle_sim.base.arrays import FloatArray, IntArray
+from vehicle_sim.plant.los import wrap
+from vehicle_sim.plant.model import ActuatorLimits, ModelParams, VesselModel, hull_force
+from vehicle_sim.plant.paths import CirclePath, Path, PathEnd, SinePath, WaypointPath
 
 _LINE, _SINE, _CIRCLE, _WAYPOINTS = 0, 1, 2, 3
 
@@ -87,8 +47,7 @@ class PathGeometry:
         self.t0 = np.stack((np.cos(chi0), np.sin(chi0)), axis=1)  # along the initial heading
         self.n0 = np.stack((-np.sin(chi0), np.cos(chi0)), axis=1)  # to starboard
         self.kind = np.zeros(n, dtype=np.int64)
-        self.speed = np.array([path.speed_m_s for path in self.paths], dtype=float)
-        self.stop = np.zeros(n, dtype=np.bool_)  # waypoints: come to rest at the last one
+        self.stop = np.zeros(n, dtype=np.bool_)  # waypoints with PathEnd.STOP
         self.shape = np.zeros((n, 2))  # sine: (amplitude, wavelength); circle: (radius, 0)
         # waypoints: the polyline from p0 through the waypoints, padded to the longest one
         segments = max(
@@ -98,7 +57,9 @@ class PathGeometry:
         self.points = np.zeros((n, segments + 1, 2))
         self.seg_dir = np.zeros((n, segments, 2))
         self.cum = np.zeros((n, segments + 1))
-        self.seg_speed = np.repeat(self.speed[:, None], segments, axis=1)  # per leg
+        # the speed of every leg (one leg for line, sine and circle), padded with the last
+        self.leg_speed = np.array([[path.speed_m_s] * segments for path in self.paths])
+        self.leg_speed = self.leg_speed.reshape(n, segments)
         for k, path in enumerate(self.paths):
             if isinstance(path, SinePath):
                 self.kind[k] = _SINE
@@ -116,9 +77,9 @@ class PathGeometry:
                 self.points[k, : w + 1] = pts
                 self.seg_dir[k, :w] = seg / length[:, None]
                 self.cum[k, 1 : w + 1] = np.cumsum(length)
-                if path.leg_speeds_m_s:
-                    self.seg_speed[k, :w] = path.leg_speeds_m_s
-                self.stop[k] = path.stop_at_end
+                self.leg_speed[k, :w] = path.leg_speeds
+                self.leg_speed[k, w:] = path.leg_speeds[-1]
+                self.stop[k] = path.end is PathEnd.STOP
             else:
                 self.kind[k] = _LINE
 
@@ -126,19 +87,20 @@ class PathGeometry:
 class LeaderKernel(NamedTuple):
     """The constants of L leaders' autopilots, as the compiled step takes them."""
 
-    kind: FloatArray  # (L,) _LINE, _SINE, _CIRCLE or _WAYPOINTS
-    seg_speed: FloatArray  # (L, W) path speed U of each leg (every column: the path's), m/s
-    seg_feedforward: FloatArray  # (L, W) d11(U)·U of each leg, N
-    stop: FloatArray  # (L,) bool: waypoints that end at rest
+    kind: IntArray  # (L,) _LINE, _SINE, _CIRCLE or _WAYPOINTS
+    leg_speed: FloatArray  # (L, W) path speed U of each leg, m/s
+    stop: FloatArray  # (L,) bool: come to rest at the end of the waypoints
     shape: FloatArray  # (L, 2)
     p0: FloatArray  # (L, 2)
     t0: FloatArray  # (L, 2)
     n0: FloatArray  # (L, 2)
-    segments: FloatArray  # (L,)
+    segments: IntArray  # (L,)
     points: FloatArray  # (L, W + 1, 2)
     seg_dir: FloatArray  # (L, W, 2)
     cum: FloatArray  # (L, W + 1)
+    params: ModelParams  # the hull, for the feed-forward d11(U)·U
     lookahead: float
+    stop_gain: float  # k_stop, 1/s
     surge_kp: float
     surge_ki: float
     heading_kp: float
@@ -147,12 +109,11 @@ class LeaderKernel(NamedTuple):
     tau_u_min: float
     tau_u_max: float
     tau_r_max: float
-    stop_gain: float
 
 
 @njit(cache=True)
-def _segment(k: LeaderKernel, i: int, a: float) -> int:
-    """The leg of leader i's waypoint path at arc length a (0 for the other paths)."""
+def _leg(k: LeaderKernel, i: int, a: float) -> int:
+    """The leg of leader i's path at parameter a (0 but on a waypoint path)."""
     if k.kind[i] != _WAYPOINTS:
         return 0
     last = k.segments[i] - 1
@@ -164,18 +125,12 @@ def _segment(k: LeaderKernel, i: int, a: float) -> int:
 
 
 @njit(cache=True)
-def _speed_reference(k: LeaderKernel, i: int, a: float) -> tuple[float, float]:
-    """(U, its feed-forward d11·U) at path parameter a: the leg's, ramped down to 0 at
-    the end of a path that stops."""
-    seg = _segment(k, i, a)
-    speed, ff = k.seg_speed[i, seg], k.seg_feedforward[i, seg]
+def _speed_ref(k: LeaderKernel, i: int, a: float) -> float:
+    """U at parameter a: the leg's speed; with PathEnd.STOP at most k_stop·(distance to go)."""
+    speed = k.leg_speed[i, _leg(k, i, a)]
     if k.stop[i]:
-        left = k.cum[i, k.segments[i]] - a
-        ramp = max(k.stop_gain * left, 0.0)
-        if ramp < speed:
-            ff = ff * ramp / speed
-            speed = ramp
-    return speed, ff
+        speed = min(speed, k.stop_gain * (k.cum[i, k.segments[i]] - a))
+    return speed
 
 
 @njit(cache=True)
@@ -204,7 +159,7 @@ def _point_and_tangent(k: LeaderKernel, i: int, a: float) -> tuple[float, float,
             c * t0y + s * n0y,
         )
     if kind == _WAYPOINTS:  # arc-length parameter, linear beyond the last point
-        seg = _segment(k, i, a)
+        seg = _leg(k, i, a)
         dx, dy = k.seg_dir[i, seg, 0], k.seg_dir[i, seg, 1]
         along = a - k.cum[i, seg]
         return k.points[i, seg, 0] + along * dx, k.points[i, seg, 1] + along * dy, dx, dy
@@ -237,8 +192,9 @@ def leader_kernel(
         e = -math.sin(chi) * (position_ne[i, 0] - px) + math.cos(chi) * (position_ne[i, 1] - py)
         ref = chi - math.atan(e / k.lookahead)
         heading_err = wrap(ref - psi[i])
-        speed, feedforward = _speed_reference(k, i, a)
+        speed = _speed_ref(k, i, a)
         speed_err = speed - nu[i, 0]
+        feedforward = hull_force(k.params, max(speed, 0.0), 0.0, 0.0)[0]  # drag d11(U)·U
         c0 = feedforward + k.surge_kp * speed_err + k.surge_ki * surge_integral[i]
         c1 = (
             k.heading_kp * heading_err
@@ -258,6 +214,8 @@ def leader_kernel(
 
 @dataclass(frozen=True)
 class LeaderState:
+    """The leader autopilots' own states: path parameter and the two integrators."""
+
     path_param: FloatArray  # (L,) a
     surge_integral: FloatArray  # (L,) ∫(U − u) dt, m
     heading_integral: FloatArray  # (L,) ∫ψ_e dt, rad·s
@@ -269,14 +227,17 @@ class LeaderState:
 
 @dataclass(frozen=True)
 class LeaderOutput:
+    """What one step of the leader autopilots gives: the command and its guidance terms."""
+
     tau: FloatArray  # (L, 2)
     heading_ref_rad: FloatArray  # (L,)
     cross_track_m: FloatArray  # (L,)
 
 
 class LeaderAutopilot:
-    """LOS path following, ψ_ref = χ(a) − atan(e/Δ), a PI surge law with the feed-forward
-    d11(U)·U and a PID heading law, of the L leaders of `geometry`."""
+    """LOS path following, ψ_ref = χ(a) − atan(e/Δ), a PI surge law on the speed reference
+    U(a) with the feed-forward d11(U)·U and a PID heading law, of the L leaders of
+    `geometry`."""
 
     def __init__(
         self,
@@ -288,14 +249,9 @@ class LeaderAutopilot:
         self.geometry = geometry
         self.gains = gains
         self.limits = limits
-        speed = geometry.seg_speed
-        nu = np.zeros((speed.size, 3))
-        nu[:, 0] = speed.ravel()
-        d11 = damping(model, nu)[0].reshape(speed.shape)
         self.kernel = LeaderKernel(
             kind=geometry.kind,
-            seg_speed=speed,
-            seg_feedforward=d11 * speed,  # drag at each leg's speed
+            leg_speed=geometry.leg_speed,
             stop=geometry.stop,
             shape=geometry.shape,
             p0=geometry.p0,
@@ -305,7 +261,9 @@ class LeaderAutopilot:
             points=geometry.points,
             seg_dir=geometry.seg_dir,
             cum=geometry.cum,
+            params=model.params,
             lookahead=gains.lookahead_m,
+            stop_gain=gains.stop_gain_1_s,
             surge_kp=gains.surge_kp,
             surge_ki=gains.surge_ki,
             heading_kp=gains.heading_kp,
@@ -314,7 +272,6 @@ class LeaderAutopilot:
             tau_u_min=limits.surge_force_min_n,
             tau_u_max=limits.surge_force_max_n,
             tau_r_max=limits.yaw_moment_max_nm,
-            stop_gain=gains.stop_gain_per_s,
         )
 
     @property

@@ -32,8 +32,8 @@ from pathlib import Path
 from pymavlink import mavutil, mavwp
 
 from autopilot.geo import GeoOrigin
-from vehicle_sim.errors import ConfigError
-from vehicle_sim.sitl_protocol import mavlink
+from vehicle_sim.base.errors import ConfigError
+from vehicle_sim.wire.sitl_protocol import mavlink
 
 MAX_ITEMS = 1000  # a larger MISSION_COUNT: MAV_MISSION_NO_SPACE
 DEFAULT_RADIUS_M = 2.0  # acceptance radius of a NAV_WAYPOINT whose param2 is 0 (WP_RADIUS)

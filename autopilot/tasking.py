@@ -24,10 +24,10 @@ import math
 from dataclasses import dataclass, replace
 
 from autopilot.geo import GeoOrigin
-from autopilot.leader import Path, WaypointPath
 from autopilot.mission import DEFAULT_RADIUS_M, DEFAULT_SPEED, NO_CHANGE, MissionItem
-from autopilot.modes import Mode
-from vehicle_sim.sitl_protocol import mavlink
+from vehicle_sim.plant.paths import Path, PathEnd, WaypointPath
+from vehicle_sim.wire.modes import Mode
+from vehicle_sim.wire.sitl_protocol import mavlink
 
 MIN_LEG_M = 0.05  # a waypoint nearer than this to the previous point is reached at once
 
@@ -197,5 +197,5 @@ def _waypoint_plan(
             last[1] + MIN_LEG_M * math.sin(heading_rad),
         )
         points, speeds = [ahead], [kept[0].speed_m_s]
-    path = WaypointPath(speeds[0], tuple(points), tuple(speeds), stop_at_end=True)
+    path = WaypointPath(speeds[0], tuple(points), tuple(speeds), PathEnd.STOP)
     return Plan(path, position_ne, heading_rad, keep_progress=False, legs=tuple(kept))

@@ -32,12 +32,12 @@ from pathlib import Path
 import numpy as np
 
 from autopilot.gains import FormationGains, LeaderGains, gains_by_name
-from autopilot.leader import LinePath
-from vehicle_sim.batch import Vary, make_variants, run_batch
-from vehicle_sim.inprocess import ClosedLoop, Records, RunSpec, run
-from vehicle_sim.model import DO_PAN, ActuatorLimits, Perturbations, VesselModel
-from vehicle_sim.scenario import ControllerKind, Scenario, VesselSpec, load_scenario
-from vehicle_sim.spin_wait import SpinPoller
+from vehicle_sim.base.spin_wait import SpinPoller
+from vehicle_sim.plant.model import DO_PAN, ActuatorLimits, Perturbations, VesselModel
+from vehicle_sim.plant.paths import LinePath
+from vehicle_sim.plant.scenario import ControllerKind, Scenario, VesselSpec, load_scenario
+from vehicle_sim.runs.batch import Vary, make_variants, run_batch
+from vehicle_sim.runs.inprocess import ClosedLoop, Records, RunSpec, run
 
 DT = 0.01
 BASELINE_TOLERANCE = 1e-9  # max |state difference| (m, rad, m/s, rad/s) baseline vs kernels
@@ -400,7 +400,7 @@ def in_child(name: str, quick: bool) -> dict[str, float]:
 def bench_udp_floor(round_trips: int, spin: bool) -> float:
     """Median µs of a 64-byte UDP round trip between two Python processes on 127.0.0.1,
     both blocking in recv, or (spin) both polling with sched_yield() in between, as
-    the lockstep stack does (vehicle_sim.spin_wait)."""
+    the lockstep stack does (vehicle_sim.base.spin_wait)."""
     echo = subprocess.Popen(
         [sys.executable, "-c", _ECHO, "spin" if spin else "block"],
         stdout=subprocess.PIPE,
@@ -430,7 +430,7 @@ def bench_udp_floor(round_trips: int, spin: bool) -> float:
 
 _ECHO = """
 import socket, sys
-from vehicle_sim.spin_wait import SpinPoller
+from vehicle_sim.base.spin_wait import SpinPoller
 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 s.bind(("127.0.0.1", 0))
 poller = SpinPoller([s], 2.0 if sys.argv[1] == "spin" else 0.0)
@@ -472,18 +472,24 @@ def _peak_rss_kb(pid: int) -> int | None:
 
 
 def bench_sitl(
-    vessels: int, duration_s: float, port_base: int, spin_ms: float | None = None
+    vessels: int,
+    duration_s: float,
+    port_base: int,
+    spin_ms: float | None = None,
+    cpus: str | None = None,
 ) -> dict[str, float]:
-    """The launcher's lockstep run (with --spin-ms if given); peak RSS: the sum of every
-    process's VmHWM, sampled every 0.2 s (a process's last sample before it exits)."""
+    """The launcher's lockstep run (with --spin-ms if given; with `cpus`, every process
+    pinned to those CPUs by taskset); peak RSS: the sum of every process's VmHWM, sampled
+    every 0.2 s (a process's last sample before it exits)."""
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / f"vee-{vessels}.toml"
         path.write_text(vee_formation_toml(vessels), encoding="utf-8")
         out = Path(tmp) / "run"
         cmd = [
+            *([] if cpus is None else ["taskset", "-c", cpus]),
             sys.executable,
             "-m",
-            "vehicle_sim.launch",
+            "vehicle_sim.sitl.launch",
             "--scenario",
             str(path),
             "--duration",
@@ -495,6 +501,10 @@ def bench_sitl(
             str(port_base),
             "--zenoh-port-base",
             str(port_base + 100),
+            "--gcs-port-base",
+            str(port_base + 150),
+            "--gcs-port",
+            str(port_base + 190),
             *([] if spin_ms is None else ["--spin-ms", str(spin_ms)]),
         ]
         peak: dict[int, int] = {}
@@ -519,9 +529,19 @@ def main() -> int:
     p.add_argument("--quick", action="store_true", help="reduced set, under a minute")
     p.add_argument("--out", type=Path, default=Path("bench.json"))
     p.add_argument("--child", choices=sorted(CHILDREN), help=argparse.SUPPRESS)
+    p.add_argument(
+        "--hosts",
+        action="store_true",
+        help="only the several-hosts set: namespaces against one host, CPUs (bench_hosts.py)",
+    )
     args = p.parse_args()
     if args.child:
         return child_main(args.child, args.quick)
+    if args.hosts:
+        import bench_hosts
+
+        sys.argv = [sys.argv[0], *(["--quick"] if args.quick else [])]
+        return bench_hosts.main()
     with open("/proc/loadavg", encoding="utf-8") as fh:
         load_before = float(fh.read().split()[0])
     results: dict[str, object] = {"quick": args.quick, "load_average_1min_before": load_before}

@@ -18,7 +18,7 @@ from pymavlink import mavutil
 from sitl_helpers import HOST, MavProxy, SitlStack, port_plan, sitl_command
 
 from autopilot.geo import GeoOrigin
-from autopilot.modes import Mode
+from vehicle_sim.wire.modes import Mode
 
 mavlink = mavutil.mavlink
 LEADER, FOLLOWER = 5, 1
@@ -101,7 +101,7 @@ def stack(tmp_path: Path) -> Iterator[tuple[SitlStack, UserGcs]]:
     sitl = SitlStack(tmp_path / "logs")
     gcs = UserGcs(ports.spare)
     try:
-        sitl.start("sitl", "vehicle_sim.launch", cmd[3:])
+        sitl.start("sitl", "vehicle_sim.sitl.launch", cmd[3:])
         yield sitl, gcs
     finally:
         gcs.close()
@@ -230,7 +230,7 @@ def test_mavsdk_health_modes_mission_hold_and_rtl(tmp_path: Path, record_propert
     sitl = SitlStack(tmp_path / "logs")
     sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
     try:
-        sitl.start("sitl", "vehicle_sim.launch", cmd[3:])
+        sitl.start("sitl", "vehicle_sim.sitl.launch", cmd[3:])
         sdk.add_any_connection(f"udpin://{HOST}:{ports.spare}")
         systems = {}
 
@@ -372,7 +372,7 @@ def test_mavproxy_flies_a_mission_guided_and_setspeed(tmp_path: Path, record_pro
     mavproxy = None
     tlog = TlogTail(state)
     try:
-        sitl.start("sitl", "vehicle_sim.launch", cmd[3:])
+        sitl.start("sitl", "vehicle_sim.sitl.launch", cmd[3:])
         mavproxy = MavProxy(f"udpin:{HOST}:{ports.spare}", state)
         for vid in FLEET:
             mavproxy.wait(f"Detected vehicle {vid}:1", 90.0)

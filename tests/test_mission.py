@@ -8,7 +8,6 @@ import math
 import pytest
 
 from autopilot.geo import GeoOrigin
-from autopilot.leader import LinePath, WaypointPath
 from autopilot.mission import (
     DEFAULT_RADIUS_M,
     ITEM_TIMEOUT_S,
@@ -18,10 +17,11 @@ from autopilot.mission import (
     Partner,
     read_mission_file,
 )
-from autopilot.modes import Mode
 from autopilot.tasking import LeaderTasking
-from vehicle_sim.errors import ConfigError
-from vehicle_sim.sitl_protocol import mavlink
+from vehicle_sim.base.errors import ConfigError
+from vehicle_sim.plant.paths import LinePath, PathEnd, WaypointPath
+from vehicle_sim.wire.modes import Mode
+from vehicle_sim.wire.sitl_protocol import mavlink
 
 ORIGIN = GeoOrigin()
 GCS = Partner(255, 190, ("127.0.0.1", 14550))
@@ -189,7 +189,9 @@ def test_a_lost_item_is_asked_for_again_then_the_upload_given_up():
 def test_tasking_flies_the_mission_legs_and_reports_them_in_order():
     tasking = LeaderTasking(LinePath(0.3), (0.0, 0.0), 0.0, ORIGIN)
     plan = tasking.make_plan(Mode.LEADER_PATH, tuple(MISSION), 1, (0.0, 0.0), 0.0)
-    assert plan is not None and isinstance(plan.path, WaypointPath) and plan.path.stop_at_end
+    assert (
+        plan is not None and isinstance(plan.path, WaypointPath) and plan.path.end == PathEnd.STOP
+    )
     assert [leg.seq for leg in plan.legs] == [1, 2, 4]
     assert plan.path.leg_speeds_m_s == (0.3, 0.3, 0.5)  # the speed item applies after it
     assert [leg.radius_m for leg in plan.legs] == [1.5, DEFAULT_RADIUS_M, DEFAULT_RADIUS_M]

@@ -1,0 +1,152 @@
+"""`asv-sim`: the SITL simulator process (one for every vessel of a scenario)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from vehicle_sim.base.cli_common import (
+    add_spin_option,
+    output_dir,
+    port_number,
+    positive_float,
+    run_main,
+    spin_seconds,
+)
+from vehicle_sim.base.udp import LOOPBACK, check_local_address
+from vehicle_sim.output.recording_options import add_recording_options, recorder_from_args
+from vehicle_sim.output.run_output import TrajectoryWriter
+from vehicle_sim.plant.scenario_options import add_scenario_options, scenario_from_args
+from vehicle_sim.sitl.sim_link import SimLink
+from vehicle_sim.sitl.simulator import ClockConfig, Simulator
+from vehicle_sim.wire.faults import LinkFaults
+from vehicle_sim.wire.sitl_protocol import SIM_PORT_BASE
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="asv-sim", description="SITL simulator for a formation.")
+    add_scenario_options(p, controller=False)
+    p.add_argument("--host", default=LOOPBACK, help=f"address to bind ({LOOPBACK})")
+    p.add_argument(
+        "--port-base",
+        type=port_number,
+        default=SIM_PORT_BASE,
+        help=f"vessel i of the scenario on port-base + i ({SIM_PORT_BASE})",
+    )
+    p.add_argument(
+        "--realtime", action="store_true", help="follow the wall clock (default lockstep)"
+    )
+    p.add_argument("--speed", type=positive_float, default=1.0, help="real-time speed-up (1)")
+    add_spin_option(p)
+    p.add_argument(
+        "--autopilot-timeout",
+        type=positive_float,
+        default=1.0,
+        help="s without actuator frames before a vessel gets zero thrust (1)",
+    )
+    p.add_argument(
+        "--connect-timeout", type=positive_float, default=30.0, help="s to wait for autopilots (30)"
+    )
+    p.add_argument(
+        "--wait-armed",
+        action="store_true",
+        help="start only once every autopilot is armed (by the ground station)",
+    )
+    p.add_argument(
+        "--link-faults",
+        default="",
+        metavar="SPEC",
+        help="faults on every vessel's link, both ways: loss=P,duplicate=P,reorder=P,delay_ms=MS",
+    )
+    p.add_argument("--fault-seed", type=int, default=0, help="seed of the injected faults (0)")
+    p.add_argument("--out", type=Path, default=Path("runs/sim"), help="directory for outputs")
+    add_recording_options(p)
+    return p
+
+
+def _percentile(values: list[float], q: float) -> float | None:
+    return float(np.percentile(values, q)) if values else None
+
+
+def _main(argv: list[str] | None) -> int:
+    args = parser().parse_args(argv)
+    check_local_address(args.host, "--host")
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    scenario = scenario_from_args(args)
+    out = output_dir(args.out)
+    clock = ClockConfig(
+        dt_s=args.dt,
+        duration_s=args.duration,
+        lockstep=not args.realtime,
+        speed=args.speed,
+        autopilot_timeout_s=args.autopilot_timeout,
+        connect_timeout_s=args.connect_timeout,
+        wait_armed=args.wait_armed,
+    )
+    ids = [v.id for v in scenario.vessels]
+    faults = LinkFaults.parse(args.link_faults, args.fault_seed)
+    spin_s = spin_seconds(args)
+    link = SimLink(args.host, args.port_base, ids, scenario.limits, faults, spin_s)
+    recorder = recorder_from_args(args, scenario, out)
+    trajectories = TrajectoryWriter(out / "trajectories.csv", np.array(ids))
+
+    def on_steps(t_s: np.ndarray, states: np.ndarray, tau: np.ndarray) -> None:
+        trajectories.append(t_s, states, tau)  # as the run goes: a killed run keeps its past
+        if recorder is not None:
+            recorder.log_plant(t_s, states, tau)
+
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    print(f"READY {' '.join(map(str, link.ports))}", flush=True)
+    # a new reset counter per simulator process: autopilots see a restarted simulator
+    sim = Simulator(scenario, clock, link, reset_counter=int(time.time()) % 256)
+    try:
+        sim.wait_for_autopilots()
+        result = sim.run(lambda k, total: print(f"PROGRESS {k} {total}", flush=True), on_steps)
+    except KeyboardInterrupt:
+        result = sim.result
+    finally:
+        link.close()
+        trajectories.close()
+        if recorder is not None:
+            recorder.close()  # SIGTERM and Ctrl-C too: the file gets its footer
+    status = {
+        "steps": len(result.t_s),
+        "planned_steps": sim.steps,
+        "wall_s": result.wall_s,
+        "real_time_factor": result.real_time_factor,
+        "lockstep": clock.lockstep,
+        "autopilot_timeouts": {str(k): v for k, v in result.timeouts.items()},
+        "late_frames": {str(k): v for k, v in result.late_frames.items()},
+        "step_latency_us_p50": _percentile(result.step_latency_us, 50),
+        "step_latency_us_p99": _percentile(result.step_latency_us, 99),
+        "resent_states": result.resent_states,
+        "faults": {"config": dataclasses.asdict(faults), "injected": link.fault_counts()}
+        if link.faults is not None
+        else None,
+        "recording_s": None if recorder is None else recorder.busy_s,
+        "links": {
+            str(vid): {"received": s.received, "rejected": s.rejected}
+            for vid, s in zip(ids, link.stats, strict=True)
+        },
+    }
+    (out / "sim_status.json").write_text(json.dumps(status, indent=2) + "\n", encoding="utf-8")
+    print(
+        f"DONE {len(result.t_s)} steps, real-time factor {result.real_time_factor:.1f}", flush=True
+    )
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_main("asv-sim", lambda: _main(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

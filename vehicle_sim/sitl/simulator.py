@@ -1,0 +1,262 @@
+"""The SITL simulator: integrates every vessel of a scenario and exchanges one
+MAVLink frame pair per vessel per step with the autopilots (see sitl_protocol).
+
+Clock modes:
+- lockstep: step k+1 is integrated only after every live vessel's controls for
+  step k arrived (deterministic, as fast as the processes allow);
+- real time × speed: steps follow the wall clock; the latest controls apply.
+An autopilot silent for longer than `autopilot_timeout_s` gets zero thrust and
+is no longer waited for, so one dead process never stalls the others; it
+rejoins with its next valid frame. Timeouts are logged and counted.
+In lockstep a state whose controls have not come back is sent again after
+max(`resend_min_s`, 4 × the running mean state-to-controls latency), as
+ArduPilot's SITL resends a frame: a lost datagram costs a few ms, not the timeout.
+An autopilot answers a repeated state with the controls it already computed.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vehicle_sim.base.arrays import FloatArray
+from vehicle_sim.base.interrupts import interrupts_deferred
+from vehicle_sim.plant.dynamics import STATE_DIM, Dynamics
+from vehicle_sim.plant.scenario import Scenario
+from vehicle_sim.sitl.sim_link import Received, SimLink
+from vehicle_sim.wire.sitl_protocol import StateFrame, dt_usec
+
+log = logging.getLogger("asv-sim")
+
+ON_STEPS_EVERY_S = 1.0  # wall s between calls of Simulator.run's on_steps (see run)
+
+
+@dataclass(frozen=True)
+class ClockConfig:
+    """How the simulator's clock runs: step, duration, lockstep or real time, timeouts."""
+
+    dt_s: float = 0.01
+    duration_s: float = 100.0
+    lockstep: bool = True
+    speed: float = 1.0  # real-time mode: simulated seconds per wall second
+    autopilot_timeout_s: float = 1.0
+    connect_timeout_s: float = 30.0
+    wait_armed: bool = False  # step 0 only once every autopilot's HEARTBEAT says armed
+    resend_min_s: float = 0.005  # lockstep: earliest resend of a state not answered
+
+
+@dataclass
+class SimResult:
+    """What a simulator run gives: the trajectories, and how the links behaved."""
+
+    t_s: FloatArray
+    states: FloatArray  # (K, N, 6)
+    tau: FloatArray  # (K, N, 2)
+    wall_s: float = 0.0
+    timeouts: dict[int, int] = field(default_factory=dict)  # vessel id -> silent episodes
+    late_frames: dict[int, int] = field(default_factory=dict)
+    # lockstep: wall µs from a vessel's state leaving the simulator to its controls arriving
+    step_latency_us: list[float] = field(default_factory=list)
+    resent_states: int = 0  # lockstep: states sent again because no controls came back
+
+    @property
+    def real_time_factor(self) -> float:
+        simulated = float(self.t_s[-1]) if len(self.t_s) else 0.0
+        return simulated / self.wall_s if self.wall_s > 0 else 0.0
+
+
+class Simulator:
+    """Integrates every vessel of a scenario with RK4, exchanging state and controls
+    with the autopilots over its `SimLink` (lockstep or real time)."""
+
+    def __init__(
+        self, scenario: Scenario, clock: ClockConfig, link: SimLink, reset_counter: int = 0
+    ) -> None:
+        self.scenario = scenario
+        self.clock = clock
+        self.link = link
+        self.reset_counter = reset_counter
+        self.dynamics = Dynamics(scenario.model, scenario.perturbations)
+        x0 = scenario.initial_states()
+        self.dynamics.rk4_step(0.0, x0, np.zeros((len(x0), 2)), clock.dt_s)  # compile now
+        self.ids = [v.id for v in scenario.vessels]
+        self.steps = round(clock.duration_s / clock.dt_s) + 1
+        n = len(self.ids)
+        self.states = np.zeros((self.steps, n, STATE_DIM))
+        self.tau = np.zeros((self.steps, n, 2))
+        self.done = 0  # steps recorded so far
+        self.silent = [False] * n
+        self.rejoining = [False] * n
+        self.result = SimResult(np.zeros(0), self.states[:0], self.tau[:0])
+        self._latency_mean_s = 0.0  # running mean of the step latency (resend timing)
+
+    def _ready(self, i: int) -> bool:
+        return self.link.peers[i] is not None and (self.link.armed[i] or not self.clock.wait_armed)
+
+    def wait_for_autopilots(self) -> list[int]:
+        """Wait until every vessel's autopilot said hello (and, with `wait_armed`, was armed
+        by the ground station), or the connect timeout; the vessels still missing."""
+        deadline = time.monotonic() + self.clock.connect_timeout_s
+        n = len(self.ids)
+        while not all(self._ready(i) for i in range(n)) and time.monotonic() < deadline:
+            self.link.poll(min(0.1, deadline - time.monotonic()))
+        missing = [self.ids[i] for i in range(n) if not self._ready(i)]
+        for i, p in enumerate(self.link.peers):
+            self.silent[i] = p is None
+        if missing:
+            log.warning("no autopilot for vessel(s) %s: zero thrust until one connects", missing)
+        return missing
+
+    def _mark_silent(self, i: int) -> None:
+        self.silent[i] = True
+        vid = self.ids[i]
+        self.result.timeouts[vid] = self.result.timeouts.get(vid, 0) + 1
+        log.warning(
+            "vessel %d: no actuator frame for %.2f s: zero thrust, no longer waited for",
+            vid,
+            self.clock.autopilot_timeout_s,
+        )
+
+    def _late(self, i: int) -> None:
+        vid = self.ids[i]
+        self.result.late_frames[vid] = self.result.late_frames.get(vid, 0) + 1
+        if self.link.stats[i].reject("actuator frame with a wrong step counter"):
+            log.warning("vessel %d: ignoring actuator frame with a wrong step counter", vid)
+
+    def _handle(self, rec: Received, t_usec: int, tau: FloatArray, sent_s: list[float]) -> bool:
+        """Take one received frame; True if it answers this step."""
+        i, frame = rec.index, rec.actuators
+        if frame is None or frame.time_usec != t_usec:
+            if frame is not None:
+                self._late(i)
+            if self.silent[i]:
+                self.rejoining[i] = True  # alive again: wait for it from the next step on
+            return False
+        tau[i] = frame.tau if frame.armed else 0.0
+        if sent_s[i] > 0:  # not resent: a latency of the stack, not of a lost datagram
+            latency_s = time.perf_counter() - sent_s[i]
+            self.result.step_latency_us.append(1e6 * latency_s)
+            self._latency_mean_s += 0.02 * (latency_s - self._latency_mean_s)
+        if self.silent[i]:
+            log.info("vessel %d: autopilot back in lockstep", self.ids[i])
+        self.silent[i] = self.rejoining[i] = False
+        return True
+
+    def _exchange_lockstep(
+        self, t_usec: int, tau: FloatArray, sent_s: list[float], frames: list[StateFrame]
+    ) -> None:
+        """Wait for this step's controls of every live or rejoining vessel (up to the timeout).
+
+        The sockets are read every step, even when no vessel is waited for, so silent
+        autopilots (and a fleet that is silent as a whole) can always come back.
+        (`poll` returns at the first datagram: a pacing wait is at most one dt.)
+        """
+        n = len(self.ids)
+        waiting = {i for i in range(n) if (not self.silent[i] or self.rejoining[i])}
+        # with nobody to wait for, go no faster than real time, so that autopilots
+        # coming back are not left behind by a free-running simulator
+        for rec in self.link.poll(0.0 if waiting else self.clock.dt_s):
+            if self._handle(rec, t_usec, tau, sent_s):
+                waiting.discard(rec.index)
+        now = time.monotonic()
+        deadline = now + self.clock.autopilot_timeout_s
+        resend_s = max(self.clock.resend_min_s, 4.0 * self._latency_mean_s)
+        resend_at = now + resend_s
+        while waiting and (remaining := deadline - (now := time.monotonic())) > 0:
+            if now >= resend_at:  # lost on the way there or back: send it again
+                for i in waiting:
+                    self.link.send_state(i, frames[i])
+                    self.result.resent_states += 1
+                    sent_s[i] = -1.0
+                resend_at = now + resend_s
+            for rec in self.link.poll(min(remaining, resend_at - now)):
+                if self._handle(rec, t_usec, tau, sent_s):
+                    waiting.discard(rec.index)
+        for i in waiting:
+            if self.rejoining[i]:
+                self.rejoining[i] = False
+            elif not self.silent[i]:
+                self._mark_silent(i)
+
+    def run(
+        self,
+        progress: Callable[[int, int], None] | None = None,
+        on_steps: Callable[[FloatArray, FloatArray, FloatArray], None] | None = None,
+    ) -> SimResult:
+        """Integrate all steps; stops early (results kept) on KeyboardInterrupt.
+
+        `on_steps(t_s, states, tau)` gets the steps recorded since its previous call,
+        every ON_STEPS_EVERY_S of wall time and once at the end (also when
+        interrupted), each step exactly once: the live recording's hook. (By wall time,
+        not simulated time: a Rerun call costs ~6 ms whatever its length, so a fast
+        lockstep hands over long chunks and a real-time run the same one second.)
+        """
+        c = self.clock
+        step_us = dt_usec(c.dt_s)
+        x = self.scenario.initial_states()
+        n = len(self.ids)
+        latest = np.zeros((n, 2))  # real-time mode: last controls received per vessel
+        last_rx = [time.monotonic()] * n
+        start = time.monotonic()
+        chunk = max(1, self.steps // 100)
+        handed = 0  # steps given to on_steps so far
+        handed_s = start  # when (monotonic s): a chunk per wall second, whatever the speed
+        try:
+            for k in range(self.steps):
+                t_usec = k * step_us
+                sent_s = []
+                frames = [StateFrame(t_usec, x[i], self.reset_counter) for i in range(n)]
+                for i in range(n):
+                    self.link.send_state(i, frames[i])
+                    sent_s.append(time.perf_counter())
+                tau = np.zeros((n, 2))
+                if c.lockstep:
+                    self._exchange_lockstep(t_usec, tau, sent_s, frames)
+                else:
+                    next_wall = start + (k + 1) * c.dt_s / c.speed
+                    while (remaining := next_wall - time.monotonic()) > 0:
+                        for rec in self.link.poll(remaining):
+                            if rec.actuators is not None:
+                                a = rec.actuators
+                                latest[rec.index] = a.tau if a.armed else 0.0
+                                last_rx[rec.index] = time.monotonic()
+                    now = time.monotonic()
+                    for i in range(n):
+                        stale = now - last_rx[i] > c.autopilot_timeout_s
+                        if stale and not self.silent[i]:
+                            self._mark_silent(i)
+                        self.silent[i] = stale
+                        tau[i] = 0.0 if stale else latest[i]
+                self.states[k] = x
+                self.tau[k] = tau
+                self.done = k + 1
+                x = self.dynamics.rk4_step(k * c.dt_s, x, tau, c.dt_s)
+                if progress is not None and (k + 1) % chunk == 0:
+                    progress(k + 1, self.steps)
+                now = time.monotonic()
+                if on_steps is not None and now - handed_s >= ON_STEPS_EVERY_S:
+                    with interrupts_deferred():
+                        on_steps(*self._recorded(handed, self.done))
+                        handed, handed_s = self.done, now
+        except KeyboardInterrupt:
+            log.warning("interrupted after %d of %d steps", self.done, self.steps)
+        self.result.wall_s = time.monotonic() - start
+        self.result.t_s = np.arange(self.done) * c.dt_s
+        self.result.states = self.states[: self.done]
+        self.result.tau = self.tau[: self.done]
+        if on_steps is not None and handed < self.done:
+            with interrupts_deferred():
+                on_steps(*self._recorded(handed, self.done))
+        return self.result
+
+    def _recorded(self, start: int, stop: int) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(t_s, states, tau) of recorded steps start..stop − 1."""
+        return (
+            np.arange(start, stop) * self.clock.dt_s,
+            self.states[start:stop],
+            self.tau[start:stop],
+        )
