@@ -230,3 +230,34 @@ def test_mission_file_read_and_checked(tmp_path):
         read_mission_file(bad, ORIGIN)
     with pytest.raises(ConfigError):
         read_mission_file(tmp_path / "missing.waypoints", ORIGIN)
+
+
+def test_leader_resumes_where_it_was_and_takes_a_new_path_at_run_time():
+    """HOLD then AUTO: the leader's progress along its path is kept (the issue's re-flown
+    leg 2); a new task's path starts at its own beginning."""
+    import numpy as np
+
+    from autopilot.fleet import FleetControl
+    from autopilot.gains import gains_by_name
+    from vehicle_sim.plant.dynamics import Dynamics
+    from vehicle_sim.plant.scenario import load_scenario
+
+    scenario = load_scenario("paper-line")
+    leader = scenario.vessel(5)
+    fleet = FleetControl(scenario, (leader,), gains_by_name("default"))
+    dyn = Dynamics(scenario.model, scenario.perturbations)
+    x = scenario.initial_states()[[scenario.index[5]]]
+    path = WaypointPath(0.3, ((12.0, 0.0), (12.0, 8.0)), (0.3, 0.3), PathEnd.STOP)
+    fleet.set_leader_path(0, path, (4.0, 0.0), 0.0)
+    for k in range(4000):  # 40 s: on the second leg
+        x = dyn.rk4_step(k * 0.01, x, fleet.step(x, np.zeros((0, 2)), 0.01).tau, 0.01)
+    progress = fleet.leader_progress(0)
+    assert progress > 8.0  # past the first waypoint
+    fleet.reset(keep_leader_progress=True)
+    assert fleet.leader_progress(0) == progress
+    fleet.step(x, np.zeros((0, 2)), 0.01)
+    assert abs(fleet.leader_progress(0) - progress) < 0.05  # not back on leg 1
+    fleet.set_leader_path(0, path, (float(x[0, 0]), float(x[0, 1])), float(x[0, 2]))
+    assert fleet.leader_progress(0) == 0.0
+    fleet.reset()
+    assert fleet.leader_progress(0) == 0.0
