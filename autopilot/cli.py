@@ -12,8 +12,9 @@ from pathlib import Path
 
 from autopilot.bus import ZENOH_PORT_BASE, BusConfig, FleetBus
 from autopilot.gains import add_gains_option, gains_by_name
+from autopilot.geo import GeoOrigin
 from autopilot.link import GroundLink, SimulatorLink
-from autopilot.vehicle_interface import GeoOrigin
+from autopilot.mission import read_mission_file
 from autopilot.vessel import AutopilotConfig, VesselAutopilot
 from vehicle_sim.base.cli_common import (
     add_spin_option,
@@ -78,8 +79,14 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--gcs-address",
-        default=f"{GCS_ADDRESS[0]}:{GCS_ADDRESS[1]}",
-        help="where to send telemetry, HOST:PORT or 'none' (127.0.0.1:14550)",
+        action="append",
+        help="where to send telemetry, HOST:PORT (repeatable) or 'none' (127.0.0.1:14550)",
+    )
+    p.add_argument(
+        "--mission",
+        type=Path,
+        metavar="FILE",
+        help="a leader's mission at start: a QGC WPL 110 file (MAVProxy's 'wp save')",
     )
     p.add_argument(
         "--signing-key",
@@ -156,7 +163,8 @@ def _main(argv: list[str] | None) -> int:
     connect = args.zenoh_connect or (
         [endpoint(scenario.index[spec.leader], LOOPBACK)] if spec.leader is not None else []
     )
-    gcs_address = None if args.gcs_address == "none" else _address(args.gcs_address)
+    given = args.gcs_address or [f"{GCS_ADDRESS[0]}:{GCS_ADDRESS[1]}"]
+    gcs_addresses = tuple(_address(a) for a in given if a != "none")
     signing_key = read_key_file(args.signing_key) if args.signing_key else None
     try:
         origin = GeoOrigin(args.origin_lat, args.origin_lon)
@@ -165,7 +173,7 @@ def _main(argv: list[str] | None) -> int:
     ground = GroundLink(
         args.bind,
         args.gcs_port_base + index,
-        gcs_address,
+        gcs_addresses,
         new_codec(args.id, AUTOPILOT_COMPONENT_ID),
         signing_key,
     )
@@ -192,9 +200,14 @@ def _main(argv: list[str] | None) -> int:
         armed_at_start=args.armed_at_start,
         origin=origin,
     )
+    if args.mission is not None and spec.is_follower:
+        raise ConfigError(f"--mission: vessel {args.id} is a follower (a leader flies missions)")
+    mission = read_mission_file(args.mission, origin) if args.mission else None
     autopilot = VesselAutopilot(
         scenario, args.id, gains_by_name(args.gains), config, link, bus, ground
     )
+    if mission is not None:
+        autopilot.load_mission(mission)
     # A plain list, not a threading.Event: a handler that takes a lock deadlocks when a
     # second signal arrives while the first one's handler holds it (seen: SIGTERM twice).
     signals: list[int] = []
@@ -209,7 +222,7 @@ def _main(argv: list[str] | None) -> int:
         args.sim_port_base + index,
         args.bind,
         ground.port,
-        args.gcs_address,
+        ", ".join(f"{h}:{p}" for h, p in gcs_addresses) or "none",
         "signed" if signing_key else "unsigned",
         listen,
     )

@@ -46,7 +46,7 @@ class PathGeometry:
         self.paths = tuple(paths)
         n = len(self.paths)
         self.p0 = np.asarray(p0, dtype=float).reshape(n, 2)
-        chi0 = np.asarray(chi0, dtype=float).reshape(n)
+        self.chi0 = chi0 = np.asarray(chi0, dtype=float).reshape(n)
         self.t0 = np.stack((np.cos(chi0), np.sin(chi0)), axis=1)  # along the initial heading
         self.n0 = np.stack((-np.sin(chi0), np.cos(chi0)), axis=1)  # to starboard
         self.kind = np.zeros(n, dtype=np.int64)

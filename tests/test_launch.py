@@ -55,6 +55,13 @@ LAUNCHES = {
         "--spawn",
         "--recording-id",
         "rec-1",
+        "--user-gcs",
+        "127.0.0.1:24551",
+        "--out",
+        "udp:127.0.0.1:24552",
+        "--user-arms",
+        "--mission",
+        "/tmp/mission.waypoints",
     ],
     "router": ["--zenoh-router", "tcp/127.0.0.1:27446", "--gcs"],
 }
@@ -73,7 +80,8 @@ def test_every_child_parses_what_the_launcher_builds(name: str) -> None:
     assert (sim.realtime, sim.spin_ms, sim.spawn) == (args.realtime, args.spin_ms, args.spawn)
     assert sim.speed == (args.speed if args.realtime else 1.0)
     assert (sim.link_faults, sim.fault_seed) == (args.link_faults, args.fault_seed)
-    assert sim.wait_armed and sim.out == OUT and sim.recording_id == args.recording_id
+    assert sim.wait_armed != args.user_arms  # with --user-arms it runs the vessels disarmed
+    assert sim.out == OUT and sim.recording_id == args.recording_id
     assert sim.rrd == OUT / "sim.rrd"
 
     for vessel in scenario.vessels:
@@ -84,7 +92,10 @@ def test_every_child_parses_what_the_launcher_builds(name: str) -> None:
         assert (ap.scenario, ap.dt, ap.gains) == (args.scenario, args.dt, args.gains)
         assert ap.controller == args.controller
         assert (ap.sim_port_base, ap.gcs_port_base) == (args.sim_port_base, args.gcs_port_base)
-        assert ap.gcs_address == f"127.0.0.1:{args.gcs_port}"
+        outputs = [o.split(":", 1)[1] for o in args.out if o.startswith("udp:")]
+        assert ap.gcs_address == [args.user_gcs, *outputs, f"127.0.0.1:{args.gcs_port}"]
+        first_leader = vessel.id == scenario.leaders[0].id
+        assert ap.mission == (args.mission.resolve() if args.mission and first_leader else None)
         assert (ap.realtime, ap.spin_ms) == (args.realtime, args.spin_ms)
         assert (ap.zenoh_faults, ap.fault_seed) == (args.zenoh_faults, args.fault_seed)
         if args.zenoh_router:
@@ -104,7 +115,7 @@ def test_every_child_parses_what_the_launcher_builds(name: str) -> None:
     gcs = gcs_cli.parser().parse_args(launch.gcs_argv(args, scenario, OUT, placement))
     assert gcs.listen == ("127.0.0.1", args.gcs_port)
     assert gcs.headless != args.gcs
-    assert gcs.start and gcs.expect == len(scenario.vessels)
+    assert gcs.start != args.user_arms and gcs.expect == len(scenario.vessels)
     assert (gcs.tlog, gcs.rrd) == (OUT / "gcs.tlog", OUT / "gcs.rrd")
     assert (gcs.scenario, gcs.recording_id) == (args.scenario, args.recording_id)
     assert gcs.signing_key == (args.signing_key.resolve() if args.signing_key else None)

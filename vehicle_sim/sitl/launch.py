@@ -29,12 +29,15 @@ from tqdm import tqdm
 
 from autopilot.bus import ZENOH_PORT_BASE
 from autopilot.gains import add_gains_option
+from autopilot.geo import GeoOrigin
+from autopilot.mission import read_mission_file
 from vehicle_sim.base.cli_common import (
     add_spin_option,
     output_dir,
     port_number,
     positive_float,
     run_main,
+    udp_address,
 )
 from vehicle_sim.base.errors import ConfigError
 from vehicle_sim.output.rerun_cli import RRD_NAME, merge_recordings
@@ -54,6 +57,8 @@ from vehicle_sim.wire.signing import generate_key_file, read_key_file, require_s
 from vehicle_sim.wire.sitl_protocol import GCS_ADDRESS, GCS_PORT_BASE, SIM_PORT_BASE
 
 READY_TIMEOUT_S = 30.0
+STACK_GCS_PORT = 14549  # the stack's own (headless) ground station: 14550 is the user's
+INSTANCE_STEP = 100  # --instance N shifts every port by N·INSTANCE_STEP
 RRD_PARTS = ("sim.rrd", "gcs.rrd")  # the simulator's and the ground station's, merged
 
 
@@ -64,7 +69,14 @@ def parser() -> argparse.ArgumentParser:
     )
     add_scenario_options(p)
     add_gains_option(p)
-    p.add_argument("--out", type=Path, default=None, help="run directory (runs/sitl-<scenario>)")
+    p.add_argument(
+        "--out",
+        action="append",
+        default=[],
+        metavar="DIR|udp:HOST:PORT",
+        help="the run directory (runs/sitl-<scenario>); or, repeatable, udp:HOST:PORT: "
+        "another ground-station output every vessel sends its telemetry to, as MAVProxy's --out",
+    )
     p.add_argument("--realtime", action="store_true", help="real-time clock instead of lockstep")
     p.add_argument("--speed", type=positive_float, default=1.0, help="real-time speed-up (1)")
     p.add_argument("--sim-port-base", type=port_number, default=SIM_PORT_BASE)
@@ -78,8 +90,37 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--gcs-port",
         type=port_number,
-        default=GCS_ADDRESS[1],
-        help=f"UDP port of the ground station on 127.0.0.1 ({GCS_ADDRESS[1]})",
+        default=STACK_GCS_PORT,
+        help=f"UDP port of the stack's own ground station ({STACK_GCS_PORT})",
+    )
+    p.add_argument(
+        "--user-gcs",
+        default=f"{GCS_ADDRESS[0]}:{GCS_ADDRESS[1]}",
+        metavar="HOST:PORT|none",
+        help="where a user's ground station listens (QGroundControl, mavproxy.py --master "
+        "udpin:127.0.0.1:14550): every vessel sends it its telemetry and takes its commands "
+        f"({GCS_ADDRESS[0]}:{GCS_ADDRESS[1]})",
+    )
+    p.add_argument(
+        "--instance",
+        type=int,
+        default=0,
+        metavar="N",
+        help=f"shift every port (simulator, Zenoh, vessels, ground stations) by {INSTANCE_STEP}·N, "
+        "to run two stacks side by side (0)",
+    )
+    p.add_argument(
+        "--user-arms",
+        action="store_true",
+        help="leave arming to the user's ground station: the stack's ground station only "
+        "records, and the simulator runs with the vessels disarmed until armed",
+    )
+    p.add_argument(
+        "--mission",
+        type=Path,
+        metavar="FILE",
+        help="a mission for the formation's leader (its first leader) at start: a QGC WPL 110 "
+        "file (MAVProxy's 'wp save'); it flies it in AUTO (LEADER_PATH)",
     )
     p.add_argument(
         "--gcs-port-base",
@@ -314,7 +355,7 @@ def gcs_argv(
         f"{placement.ground_station}:{args.gcs_port}",
         "--tlog",
         str(out / "gcs.tlog"),
-        "--start",
+        *([] if args.user_arms else ["--start"]),
         "--expect",
         str(len(scenario.vessels)),
         *_signing_argv(args),
@@ -330,7 +371,8 @@ def gcs_argv(
 
 
 def sim_argv(args: argparse.Namespace, out: Path, placement: Placement) -> list[str]:
-    """asv-sim's arguments: it starts step 0 once the ground station armed every vessel."""
+    """asv-sim's arguments: it starts step 0 once the ground station armed every vessel
+    (with --user-arms at once, the vessels disarmed until the user arms them)."""
     return [
         *_run_argv(args),
         "--host",
@@ -343,7 +385,7 @@ def sim_argv(args: argparse.Namespace, out: Path, placement: Placement) -> list[
         str(args.autopilot_timeout),
         "--out",
         str(out),
-        "--wait-armed",
+        *([] if args.user_arms else ["--wait-armed"]),
         "--rrd",
         str(out / RRD_PARTS[0]),
         "--recording-id",
@@ -395,8 +437,12 @@ def autopilot_argv(
         str(args.sim_port_base),
         "--gcs-port-base",
         str(args.gcs_port_base),
-        "--gcs-address",
-        f"{placement.ground_station}:{args.gcs_port}",
+        *(x for address in gcs_outputs(args, placement) for x in ("--gcs-address", address)),
+        *(
+            ["--mission", str(args.mission.resolve())]
+            if _flies_mission(args, scenario, vessel_id)
+            else []
+        ),
         *zenoh,
         "--zenoh-faults",
         args.zenoh_faults,
@@ -409,6 +455,51 @@ def autopilot_argv(
         *_signing_argv(args),
         *(["--insecure-ground"] if args.insecure_ground else []),
     ]
+
+
+def gcs_outputs(args: argparse.Namespace, placement: Placement) -> list[str]:
+    """Where every vessel sends its telemetry (HOST:PORT): the user's ground station
+    (--user-gcs), each --out udp:HOST:PORT, and the stack's own ground station."""
+    outputs = []
+    for given in [args.user_gcs, *(o for o in args.out if o.startswith(("udp:", "udpout:")))]:
+        if given == "none":
+            continue
+        text = given.split(":", 1)[1] if given.startswith(("udp:", "udpout:")) else given
+        try:
+            host, port = udp_address(text)
+        except argparse.ArgumentTypeError as exc:
+            raise ConfigError(f"ground-station output {given}: {exc}") from None
+        outputs.append(f"{host}:{port}")
+    return [*outputs, f"{placement.ground_station}:{args.gcs_port}"]
+
+
+def _run_dir(args: argparse.Namespace) -> Path | None:
+    """The run directory among --out (the one that is not udp:HOST:PORT)."""
+    dirs = [o for o in args.out if not o.startswith(("udp:", "udpout:"))]
+    if len(dirs) > 1:
+        raise ConfigError(f"--out: one run directory, got {', '.join(dirs)}")
+    return Path(dirs[0]) if dirs else None
+
+
+def _shift_ports(args: argparse.Namespace) -> None:
+    """--instance N: every port of the stack (and the user's ground station's) + 100·N."""
+    if not 0 <= args.instance <= 50:
+        raise ConfigError(f"--instance must be in 0..50, got {args.instance}")
+    shift = INSTANCE_STEP * args.instance
+    for name in ("sim_port_base", "zenoh_port_base", "gcs_port_base", "gcs_port"):
+        port = getattr(args, name) + shift
+        if port > 65535:
+            raise ConfigError(f"--instance {args.instance}: port {port} is beyond 65535")
+        setattr(args, name, port)
+    if args.user_gcs != "none" and shift:
+        host, sep, port = args.user_gcs.rpartition(":")
+        if sep and port.isdigit():
+            args.user_gcs = f"{host}:{int(port) + shift}"
+
+
+def _flies_mission(args: argparse.Namespace, scenario: Scenario, vessel_id: int) -> bool:
+    """--mission goes to the formation's leader (the scenario's first leader)."""
+    return args.mission is not None and vessel_id == scenario.leaders[0].id
 
 
 def _zenoh_endpoint(
@@ -471,7 +562,11 @@ def _start_fleet(
 
 def _main(argv: list[str] | None) -> int:
     args = parser().parse_args(argv)
+    _shift_ports(args)
+    run_dir = _run_dir(args)
     scenario = scenario_from_args(args)
+    if args.mission is not None:
+        read_mission_file(args.mission, GeoOrigin())  # a bad file fails here, before any start
     LinkFaults.parse(args.link_faults)  # bad specs fail here, before any process starts
     LinkFaults.parse(args.zenoh_faults)
     process_faults = [ProcessFault.parse(ProcessAction.KILL, x) for x in args.kill] + [
@@ -489,7 +584,8 @@ def _main(argv: list[str] | None) -> int:
             "a ground-station link",
             "--insecure-ground",
         )
-    out = (args.out or Path("runs") / f"sitl-{scenario.name}").resolve()
+    gcs_outputs(args, placement)  # a malformed --user-gcs or --out udp: fails here
+    out = (run_dir or Path("runs") / f"sitl-{scenario.name}").resolve()
     if args.print_commands or not placement.on_one_host:
         _prepare_signing(args)
         _print_commands(args, scenario, out, placement, plan)
