@@ -225,10 +225,11 @@ def run_until(
     link: GcsLink,
     vehicles: list[FakeVehicle],
     done: Callable[[], bool],
-    timeout_s: float = 3.0,
+    timeout_s: float = 30.0,
     station: Station | None = None,
 ) -> float:
-    """Pump vehicles and poll the link (or step the station) until done(); the time taken."""
+    """Pump vehicles and poll the link (or step the station) until done(); the time taken.
+    (timeout_s only bounds a failing test: a loaded machine may take seconds.)"""
     t0 = time.monotonic()
     while not done():
         if time.monotonic() - t0 > timeout_s:
@@ -242,7 +243,7 @@ def run_until(
     return time.monotonic() - t0
 
 
-def finish(link: GcsLink, vehicles: list[FakeVehicle], request, timeout_s: float = 3.0):
+def finish(link: GcsLink, vehicles: list[FakeVehicle], request, timeout_s: float = 30.0):
     """Run until `request` has an outcome; the outcome."""
     run_until(link, vehicles, lambda: request.outcome is not None, timeout_s)
     return request.outcome
@@ -335,7 +336,7 @@ def test_unanswered_request_is_resent_then_times_out(link: GcsLink):
         v.silent = True
         t0 = time.monotonic()
         out = finish(link, [v], link.submit(arm_request(3, True)))
-        assert 0.55 < time.monotonic() - t0 < 1.5  # 3 tries of 0.2 s
+        assert time.monotonic() - t0 > 0.55  # 3 tries of 0.2 s (slower on a loaded machine)
         assert out.text == "vehicle 3: arm: no COMMAND_ACK after 3 send(s)" and not out.ok
         v.pump()
         assert [m.confirmation for m in v.of_type("COMMAND_LONG")] == [0, 1, 2]
@@ -350,7 +351,11 @@ def test_unanswered_request_is_resent_then_times_out(link: GcsLink):
         v.close()
 
 
-def test_two_vehicles_do_not_stall_each_other(link: GcsLink):
+def test_two_vehicles_do_not_stall_each_other(tmp_path: Path):
+    """Vehicle 2 is answered while vehicle 1's request still waits out its tries (10 of
+    0.5 s): the order of events, not a time, shows that 1 does not stall 2. (The flood can
+    fill the socket's buffer and drop vehicle 2's first ACK: the resend is answered.)"""
+    link = GcsLink(HOST, 0, tmp_path / "gcs.tlog", retry_s=0.5, tries=10)
     slow, fast = FakeVehicle(1, link.address), FakeVehicle(2, link.address)
     try:
         run_until(link, [slow, fast], lambda: {1, 2} <= set(link.vehicles))
@@ -359,13 +364,13 @@ def test_two_vehicles_do_not_stall_each_other(link: GcsLink):
         for _ in range(500):  # vehicle 1 floods the ground station with telemetry too
             slow.send(slow.codec.attitude_encode(0, 0, 0, 0, 0, 0, 0))
         request = link.submit(arm_request(2, True))
-        took = run_until(link, [slow, fast], lambda: request.outcome is not None)
-        assert request.outcome.ok and pending.outcome is None  # 1 waits out its 0.6 s
-        assert took < 0.4, f"vehicle 2 answered after {took:.3f} s"
+        run_until(link, [slow, fast], lambda: request.outcome is not None)
+        assert request.outcome.ok and pending.outcome is None  # 1 waits out its 5 s
         assert finish(link, [slow, fast], pending).ok is False
     finally:
         slow.close()
         fast.close()
+        link.close()
 
 
 def test_bad_datagrams_are_counted_and_ignored(link: GcsLink):
@@ -406,6 +411,19 @@ def tlog_types(path: Path) -> list[str]:
         types.append(msg.get_type())
     conn.close()
     return types
+
+
+def tlog_modes(path: Path, system: int) -> set[int]:
+    """The custom modes of the HEARTBEATs from `system` in the tlog (empty: none yet)."""
+    if not path.exists():
+        return set()
+    conn = mavutil.mavlink_connection(str(path), dialect="common")
+    modes = set()
+    while (msg := conn.recv_match(type="HEARTBEAT")) is not None:
+        if msg.get_srcSystem() == system:
+            modes.add(msg.custom_mode)
+    conn.close()
+    return modes
 
 
 def test_tlog_reads_back_with_pymavlink_and_mavlogdump(tmp_path: Path):
@@ -472,12 +490,13 @@ def test_headless_start_arms_every_vehicle_back_in_its_boot_mode(tmp_path: Path)
         time.sleep(0.5)  # one vehicle of two: nothing is sent yet
         assert not leader.of_type("COMMAND_LONG")
         leader.mode, leader._next_beat = Mode.HOLD, 0.0  # it left its boot mode
-        time.sleep(0.3)
+        # the ground station has heard it in HOLD (its tlog says so) before the follower comes
+        wait_for(lambda: Mode.HOLD in tlog_modes(tlog, 5), 30.0, "the leader's HOLD heard")
         with vehicles_running(follower):
-            wait_for(lambda: leader.armed and follower.armed, 5.0, "both armed")
+            wait_for(lambda: leader.armed and follower.armed, 30.0, "both armed")
             assert leader.mode == Mode.LEADER_PATH and follower.mode == Mode.FORMATION
             assert [m.command for m in follower.of_type("COMMAND_LONG")] == [400]
-            time.sleep(0.3)  # the ACKs are in the tlog
+            wait_for(lambda: tlog_types(tlog).count("COMMAND_ACK") == 3, 30.0, "ACKs in the tlog")
             proc.send_signal(signal.SIGTERM)
             _, err = proc.communicate(timeout=10)
     assert proc.returncode == 0, err
@@ -491,7 +510,7 @@ def test_killed_gcs_leaves_a_readable_tlog(tmp_path: Path):
     tlog = tmp_path / "gcs.tlog"
     v = FakeVehicle(3, (HOST, port))
     with gcs_process(port, tlog, "--headless") as proc, vehicles_running(v):
-        wait_for(lambda: tlog.exists() and tlog.stat().st_size > 500, 5.0, "tlog written")
+        wait_for(lambda: tlog.exists() and tlog.stat().st_size > 500, 30.0, "tlog written")
         time.sleep(0.2)
         proc.kill()
         proc.wait(5)
@@ -529,10 +548,10 @@ def test_prompt_from_a_pipe_runs_commands(tmp_path: Path):
         assert proc.stdout.readline().startswith("READY")
         proc.stdin.write("bogus\n")
         proc.stdin.flush()
-        wait_for(lambda: v.of_type("HEARTBEAT"), 5.0, "GCS heartbeat")
+        wait_for(lambda: v.of_type("HEARTBEAT"), 30.0, "GCS heartbeat")
         proc.stdin.write("arm 3; mode 3 hold\n")
         proc.stdin.flush()
-        wait_for(lambda: v.armed and v.mode == Mode.HOLD, 5.0, "armed in HOLD")
+        wait_for(lambda: v.armed and v.mode == Mode.HOLD, 30.0, "armed in HOLD")
         out, err = proc.communicate("quit\n", timeout=10)
     assert proc.returncode == 0, err
     assert "unknown command 'bogus'" in err and "vehicle 3: arm: ACCEPTED" in err

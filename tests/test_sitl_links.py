@@ -214,7 +214,7 @@ def test_truncated_frame_does_not_swallow_the_next_simulator_datagram():
             for _ in range(3):
                 autopilot.sendto(valid, (HOST, ports.sim_base))
             frames = []
-            deadline = time.monotonic() + 2.0
+            deadline = time.monotonic() + 30.0  # a bound: the frames come at once
             while len(frames) < 3 and time.monotonic() < deadline:
                 frames += [r for r in link.poll(0.2) if r.actuators is not None]
     finally:
@@ -417,7 +417,7 @@ def test_simulator_lockstep_timeout_zero_thrust_for_a_silent_autopilot():
     scenario = parse_scenario(TWO_VESSELS)
     dt, duration = 0.01, 2.0
     clock = ClockConfig(
-        dt_s=dt, duration_s=duration, autopilot_timeout_s=0.2, connect_timeout_s=10.0
+        dt_s=dt, duration_s=duration, autopilot_timeout_s=1.0, connect_timeout_s=10.0
     )
     silent_k, back_k = 50, 120  # vessel 2 silent for steps 50..119
     sim, result, expected = run_simulator(scenario, clock, {2: (silent_k, back_k)})
@@ -445,7 +445,7 @@ def test_simulator_lockstep_every_autopilot_silent_then_back():
     scenario = parse_scenario(TWO_VESSELS)
     dt, duration = 0.01, 2.0
     clock = ClockConfig(
-        dt_s=dt, duration_s=duration, autopilot_timeout_s=0.2, connect_timeout_s=10.0
+        dt_s=dt, duration_s=duration, autopilot_timeout_s=1.0, connect_timeout_s=10.0
     )
     silent_k, back_k = 50, 100
     sim, result, expected = run_simulator(

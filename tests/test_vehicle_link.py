@@ -113,14 +113,15 @@ class GroundStation:
         return self.wait_ack(vessel_id, command)
 
     def wait_ack(self, vessel_id: int, command: int) -> int | None:
-        """The MAV_RESULT of the next COMMAND_ACK of `command`, or None within 2 s."""
+        """The MAV_RESULT of the next COMMAND_ACK of `command`, or None within 10 s (a bound
+        for a loaded machine: an answer usually comes within milliseconds)."""
         ack = self.wait_for(
             lambda m: (
                 m.get_type() == "COMMAND_ACK"
                 and m.get_srcSystem() == vessel_id
                 and m.command == command
             ),
-            2.0,
+            10.0,
         )
         return None if ack is None else ack.result
 
@@ -240,10 +241,9 @@ def test_vessels_look_like_mavlink_vehicles_and_boot_disarmed(fleet: GroundStati
         fleet.wait_type(vid, "ATTITUDE")
         pos = fleet.wait_type(vid, "GLOBAL_POSITION_INT")
         assert abs(pos.lat / 1e7 - 63.44) < 1e-3 and abs(pos.lon / 1e7 - 10.40) < 1e-3
-    time.sleep(2.0)
-    local = fleet.wait_type(LEADER, "LOCAL_POSITION_NED")
+    # the simulated time goes on (an event, not a wall-clock wait: a loaded machine is slower)
+    local = fleet.wait_type(LEADER, "LOCAL_POSITION_NED", lambda m: m.time_boot_ms > 1000, 60.0)
     assert abs(local.x - 4.0) < 0.05 and abs(local.y) < 0.05, "a disarmed vessel moved"
-    assert local.time_boot_ms > 1000  # the simulated time goes on
 
 
 def test_arm_and_modes_answered_and_followed(fleet: GroundStation):
