@@ -143,6 +143,8 @@ class FleetBus:
         self._positions: zenoh.Subscriber | None = None
         self._alive = None
         self.silences = 0
+        self.leader_losses = 0  # the leader's token gone (killed, or frozen beyond the lease)
+        self.longest_gap_s = 0.0  # the longest wall time between two of its positions
         self._alive_since_s = time.monotonic()
         self._wanting_since_s: float | None = None  # since when a position is wanted, unheard
         self._silence_told = False
@@ -161,6 +163,7 @@ class FleetBus:
                 if alive != self._leader_alive:
                     log.info("leader %s %s", self.leader_id, "alive" if alive else "gone")
                     self._alive_since_s = time.monotonic()
+                    self.leader_losses += not alive
                 self._leader_alive = alive
                 if not alive:
                     self._samples.clear()
@@ -203,6 +206,10 @@ class FleetBus:
             return
         self.leader_heard = True
         s = LeaderSample(t, north, east, time.monotonic())
+        previous = self._latest
+        if t != HELLO_TIME_USEC and previous is not None and previous.time_usec != HELLO_TIME_USEC:
+            gap = s.received_monotonic_s - previous.received_monotonic_s
+            self.longest_gap_s = max(self.longest_gap_s, gap)
         self._latest = s  # a hello too: the leader's position before the first step
         if t != HELLO_TIME_USEC:
             self._samples[t] = s

@@ -194,7 +194,8 @@ def _main(argv: list[str] | None) -> int:
             "vessel %d down after %d steps: %d resets, %d failsafes, %d stale measurements, "
             "%d repeated and %d late states, "
             "%d ground-station failsafes; simulator link rejected %s; ground link ignored %s; "
-            "requests refused %s; measurement faults injected %s; %d leader silences",
+            "requests refused %s; measurement faults injected %s; %d leader silences; "
+            "leader lost %d times, longest gap between its positions %.3f s",
             args.id,
             autopilot.steps,
             autopilot.resets,
@@ -208,6 +209,8 @@ def _main(argv: list[str] | None) -> int:
             autopilot.refused,
             dict(bus.faults.counts) if bus.faults is not None else {},
             bus.silences,
+            bus.leader_losses,
+            bus.longest_gap_s,
         )
     return 0
 

@@ -123,6 +123,7 @@ def _main(argv: list[str] | None) -> int:
         "lockstep": clock.lockstep,
         "autopilot_timeouts": {str(k): v for k, v in result.timeouts.items()},
         "late_frames": {str(k): v for k, v in result.late_frames.items()},
+        "longest_controls_gap_s": {str(k): round(v, 3) for k, v in result.longest_gap_s.items()},
         "step_latency_us_p50": _percentile(result.step_latency_us, 50),
         "step_latency_us_p99": _percentile(result.step_latency_us, 99),
         "resent_states": result.resent_states,

@@ -62,6 +62,8 @@ class SimResult:
     # lockstep: wall µs from a vessel's state leaving the simulator to its controls arriving
     step_latency_us: list[float] = field(default_factory=list)
     resent_states: int = 0  # lockstep: states sent again because no controls came back
+    # real time: per vessel, the longest wall time between two of its controls arriving
+    longest_gap_s: dict[int, float] = field(default_factory=dict)
 
     @property
     def real_time_factor(self) -> float:
@@ -223,7 +225,13 @@ class Simulator:
                             if rec.actuators is not None:
                                 a = rec.actuators
                                 latest[rec.index] = a.tau if a.armed else 0.0
-                                last_rx[rec.index] = time.monotonic()
+                                rx = time.monotonic()
+                                vid = self.ids[rec.index]
+                                gap = max(
+                                    self.result.longest_gap_s.get(vid, 0.0), rx - last_rx[rec.index]
+                                )
+                                self.result.longest_gap_s[vid] = gap
+                                last_rx[rec.index] = rx
                     now = time.monotonic()
                     for i in range(n):
                         stale = now - last_rx[i] > c.autopilot_timeout_s
