@@ -78,7 +78,11 @@ class BusConfig:
     mode: str = "peer"  # "peer", or "client" of a router
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
-    lease_ms: int = 1000  # how soon a frozen peer is declared gone
+    # How soon a frozen peer's token is declared gone. A killed peer's goes at once (its TCP
+    # link closes) and a frozen leader is noticed by the age of its positions
+    # (`--leader-timeout`), so the lease only has to outlast a busy machine: at 1 s, a
+    # leader's token flapped 3-4 times a minute at load average 30 (scripts/load.py).
+    lease_ms: int = 10_000
     faults: LinkFaults | None = None  # injected on the leader's samples as they arrive
     spin_s: float = 0.0  # lockstep waits for a sample poll this long before sleeping
 

@@ -47,7 +47,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--realtime", action="store_true", help="simulator in real-time mode")
     add_spin_option(p)
     p.add_argument(
-        "--leader-timeout", type=positive_float, default=1.0, help="failsafe after s (1)"
+        "--leader-timeout",
+        type=positive_float,
+        default=AutopilotConfig.leader_timeout_s,
+        help=f"failsafe after s without leader positions ({AutopilotConfig.leader_timeout_s:g})",
     )
     p.add_argument("--zenoh-mode", default="peer", choices=["peer", "client"])
     p.add_argument("--zenoh-port-base", type=port_number, default=ZENOH_PORT_BASE)
@@ -195,7 +198,8 @@ def _main(argv: list[str] | None) -> int:
             "%d repeated and %d late states, "
             "%d ground-station failsafes; simulator link rejected %s; ground link ignored %s; "
             "requests refused %s; measurement faults injected %s; %d leader silences; "
-            "leader lost %d times, longest gap between its positions %.3f s",
+            "leader lost %d times, longest gap between its positions %.3f s, "
+            "oldest newest position needed %.3f s",
             args.id,
             autopilot.steps,
             autopilot.resets,
@@ -211,6 +215,7 @@ def _main(argv: list[str] | None) -> int:
             bus.silences,
             bus.leader_losses,
             bus.longest_gap_s,
+            autopilot.oldest_leader_sample_s,
         )
     return 0
 

@@ -10,7 +10,8 @@ DISARMED (zero thrust) in its natural mode, LEADER_PATH for a leader, FORMATION
 for a follower, and moves once a ground station arms it (or `armed_at_start`,
 ArduPilot's ARMING_REQUIRE = 0). HOLD gives zero thrust. FAILSAFE: a follower in
 FORMATION whose leader is lost (liveliness token gone, or no position for
-`leader_timeout_s`) gets zero thrust until the leader's positions return, then
+`leader_timeout_s` of wall time and of simulated time: a stack stalled as a whole on a
+busy machine loses no leader) gets zero thrust until the leader's positions return, then
 FORMATION again. The controller restarts clean whenever it starts acting again
 (armed, out of HOLD or FAILSAFE) and when the simulator's time goes backwards by
 more than STALE_WINDOW_US or its reset counter changes (a restarted simulator).
@@ -23,6 +24,7 @@ Ground station silent for GCS_FS_TIMEOUT after it was heard: GCS_FS_ACTION
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections import deque
 from collections.abc import Callable
@@ -31,7 +33,7 @@ from typing import Protocol
 
 import numpy as np
 
-from autopilot.bus import LeaderSample
+from autopilot.bus import HELLO_TIME_USEC, LeaderSample
 from autopilot.fleet import FleetControl, FleetStep
 from autopilot.gains import FormationGains
 from autopilot.params import GCS_FS_HOLD, ParamTable, VesselSettings
@@ -98,7 +100,11 @@ class AutopilotConfig:
 
     dt_s: float = 0.01
     lockstep: bool = True
-    leader_timeout_s: float = 1.0  # wall s without leader positions before the failsafe
+    # s without leader positions (wall and simulated) before the failsafe: a frozen leader
+    # is noticed within 3 s. Measured at load average 20-30 (scripts/load.py, real time):
+    # the newest position up to 2.5 s old in wall time, but only while the whole stack had
+    # stalled (so the simulated-time condition), and 1 s when the stack ran
+    leader_timeout_s: float = 2.0
     lockstep_wait_s: float = 0.2  # wall s to wait for the leader's sample of step k − 1
     heartbeat_period_s: float = 1.0
     telemetry_period_s: float = 0.1  # ATTITUDE, positions, NAMED_VALUE_FLOAT (wall s)
@@ -156,6 +162,7 @@ class VesselAutopilot:
         self.resets = 0
         self.failsafes = 0
         self.stale_measurements = 0
+        self.oldest_leader_sample_s = 0.0  # the greatest age of the newest one, when it was needed
         self.repeated_states = 0
         self.late_states = 0
         self.gcs_failsafes = 0
@@ -328,11 +335,18 @@ class VesselAutopilot:
         sample = self.bus.leader_sample(wanted, wait)
         if sample is None:
             latest = self.bus.latest
-            fresh = (
-                latest is not None
-                and time.monotonic() - latest.received_monotonic_s < self.config.leader_timeout_s
+            if latest is None or not self.bus.leader_alive:
+                return None
+            # lost when its newest position is leader_timeout_s old in wall time and in
+            # simulated time: a stack that stalled as a whole (a busy machine) has lost nothing
+            age = time.monotonic() - latest.received_monotonic_s
+            self.oldest_leader_sample_s = max(self.oldest_leader_sample_s, age)
+            simulated_age_s = (
+                math.inf
+                if latest.time_usec == HELLO_TIME_USEC
+                else (time_usec - latest.time_usec) / 1e6
             )
-            if not (self.bus.leader_alive and fresh):
+            if min(age, simulated_age_s) >= self.config.leader_timeout_s:
                 return None
             sample = latest
             self.stale_measurements += 1

@@ -384,7 +384,7 @@ class SitlStack:
     ) -> tuple[Proc, dict[int, Proc]]:
         """Simulator (waited for READY) and one autopilot per vessel, all on `ports`."""
         sim = self.start_sim(ports.sim_base, sim_duration_s, autopilot_timeout_s)
-        _, ready = sim.wait_line("READY", 30.0)
+        _, ready = sim.wait_line("READY", 120.0)
         expected = [ports.sim_base + i for i in range(len(scenario.vessels))]
         assert ready.split()[1:] == [str(p) for p in expected]
         autopilots = {

@@ -205,12 +205,12 @@ def test_simulator_restart_resets_the_autopilots(sitl_stack: SitlStack):
     sim.popen.wait(10)
     offsets = {vid: len(ap.log_text()) for vid, ap in autopilots.items()}
     again = sitl_stack.start_sim(ports.sim_base, 30.0, 1.0, name="sim-restarted")
-    again.wait_line("READY", 30.0)
+    again.wait_line("READY", 120.0)
     for vid, ap in autopilots.items():
         wait_for_log(
             ap.log, r"controller reset \(simulator time went backwards", 30.0, offsets[vid]
         )
-    wait_in_lockstep(again.log, [LEADER, *FOLLOWERS], 30.0)
+    wait_in_lockstep(again.log, [LEADER, *FOLLOWERS], 120.0)
     again.wait_line("DONE", 120.0)
     errors = follower_errors(SCENARIO, sitl_stack.out / "trajectories.csv")
     for fid, err in errors.items():

@@ -171,7 +171,7 @@ def start_stack(stack: SitlStack, out: Path) -> tuple[Proc, Proc, dict[int, Proc
     """Simulator, ground station (as asv-sitl starts it) and autopilots telemetering to it."""
     ports = port_plan(N)
     sim = stack.start_sim(ports.sim_base, SIM_DURATION_S, AUTOPILOT_TIMEOUT_S)
-    sim.wait_line("READY", 30.0)
+    sim.wait_line("READY", 120.0)
     gcs = stack.start(
         "gcs",
         "gcs.cli",
@@ -187,7 +187,7 @@ def start_stack(stack: SitlStack, out: Path) -> tuple[Proc, Proc, dict[int, Proc
         ],
         pipe_stdout=True,
     )
-    gcs.wait_line("READY", 30.0)
+    gcs.wait_line("READY", 120.0)
     autopilots = {}
     for v in SCENARIO.vessels:
         args = stack.autopilot_args(v.id, ports.sim_base, ports.zenoh_base)
@@ -365,7 +365,7 @@ def test_hostile_input_on_every_port(tmp_path: Path, sitl_stack: SitlStack, reco
     wall["corpus generation"] = time.monotonic() - t0
     chunk = (round(SIM_DURATION_S / 0.01) + 1) // 100  # steps between PROGRESS lines
     sim.wait_progress(chunk, PROGRESS_TIMEOUT_S)
-    wait_in_lockstep(sim.log, IDS, 30.0)
+    wait_in_lockstep(sim.log, IDS, 120.0)
     wall["stack start"] = time.monotonic() - t0
 
     index = {v.id: i for i, v in enumerate(SCENARIO.vessels)}
@@ -433,7 +433,7 @@ def test_hostile_input_on_every_port(tmp_path: Path, sitl_stack: SitlStack, reco
         clean.close()
     at = sim.progress()
     sim.wait_progress(at + 2, PROGRESS_TIMEOUT_S)
-    wait_in_lockstep(sim.log, IDS, 30.0)
+    wait_in_lockstep(sim.log, IDS, 120.0)
     failures = dead(procs, all_targets)
     assert not failures, "after the fuzz:\n" + "\n".join(failures)
 

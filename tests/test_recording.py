@@ -255,8 +255,8 @@ def test_sim_sigterm_closes_recording(sitl_stack: SitlStack) -> None:
     complete (it verifies without a repair) and holds every step simulated."""
     ports = port_plan(5)
     sim = sitl_stack.start_sim(ports.sim_base, 100.0, extra=["--connect-timeout", "0.5"])
-    sim.wait_line("READY", 30.0)
-    sim.wait_progress(200, 30.0)
+    sim.wait_line("READY", 120.0)
+    sim.wait_progress(200, 120.0)
     sim.popen.send_signal(signal.SIGTERM)
     assert sim.popen.wait(30) == 0
     path = sitl_stack.out / "formation.rrd"

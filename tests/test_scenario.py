@@ -254,12 +254,20 @@ def test_cli_tiny_run_succeeds(tiny_run):
 def test_cli_metrics_json(tiny_run):
     _, out = tiny_run
     doc = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
-    assert set(doc) == {"scenario", "gains", "duration_s", "dt_s", "wall_s", "followers"}
+    assert set(doc) == {
+        "scenario",
+        "gains",
+        "duration_s",
+        "dt_s",
+        "wall_s",
+        "compile_s",
+        "followers",
+    }
     assert doc["scenario"] == "paper-line"
     assert doc["gains"] == "default"
     assert doc["duration_s"] == 2.0
     assert doc["dt_s"] == 0.01
-    assert doc["wall_s"] > 0
+    assert doc["wall_s"] > 0 and doc["compile_s"] > 0  # the loop, and the kernels' first step
     followers = doc["followers"]
     assert [f["id"] for f in followers] == [1, 2, 3, 4]
     keys = {

@@ -176,7 +176,7 @@ def test_leader_killed_then_restarted(sitl_stack: SitlStack, record_property):
     sim, autopilots = sitl_stack.start_fleet(SCENARIO, ports, 300.0, 0.5)
     chunk = (round(300.0 / 0.01) + 1) // 100  # steps between PROGRESS lines
     sim.wait_progress(2 * chunk, 90.0)  # ~6 s simulated in formation
-    wait_in_lockstep(sim.log, FOLLOWERS, 30.0)  # after a slow first step, say
+    wait_in_lockstep(sim.log, FOLLOWERS, 120.0)  # after a slow first step, say
 
     for fid in FOLLOWERS:
         changes = _mode_changes(autopilots[fid].log_text())
@@ -204,7 +204,7 @@ def test_leader_killed_then_restarted(sitl_stack: SitlStack, record_property):
     print(f"\nfailsafe delay after SIGKILL of the leader (s): {delays}")
     record_property("failsafe_delay_s", max(delays.values()))
 
-    sim.wait_progress(at_kill + 2 * chunk, 30.0)  # the simulator did not stall
+    sim.wait_progress(at_kill + 2 * chunk, 120.0)  # the simulator did not stall
     wait_for_log(sim.log, rf"vessel {LEADER}: no actuator frame", 10.0, start=sim_offset)
     for fid in FOLLOWERS:
         assert autopilots[fid].alive(), f"follower {fid} died"
@@ -252,7 +252,7 @@ def test_frozen_follower_rejoins_the_lockstep(sitl_stack: SitlStack, record_prop
     try:
         wait_for_log(sim.log, rf"vessel {vid}: no actuator frame", 10.0, start=offset)
         at_freeze = sim.progress()
-        sim.wait_progress(at_freeze + chunk, 30.0)  # the others go on without it
+        sim.wait_progress(at_freeze + chunk, 120.0)  # the others go on without it
         offset = len(sim.log_text())
     finally:
         os.kill(frozen.pid, signal.SIGCONT)

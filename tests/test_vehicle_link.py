@@ -205,7 +205,7 @@ def start_pair(
     stack.scenario = str(scenario)
     ports = port_plan(2)
     sim = stack.start_sim(ports.sim_base, duration_s=600.0, extra=["--realtime", "--speed", "4"])
-    sim.wait_line("READY", 30.0)
+    sim.wait_line("READY", 120.0)
     gcs = GroundStation(ports.gcs, {LEADER: ports.gcs_base, FOLLOWER: ports.gcs_base + 1})
     for vid in (LEADER, FOLLOWER):
         args = stack.autopilot_args(vid, ports.sim_base, ports.zenoh_base)

@@ -8,6 +8,7 @@ import math
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -110,3 +111,32 @@ def add_spin_option(p: argparse.ArgumentParser) -> None:
 def spin_seconds(args: argparse.Namespace) -> float:
     """The polling window of --spin-ms in s: none in real time (`--realtime`)."""
     return 0.0 if args.realtime else args.spin_ms / 1000.0
+
+
+class SlowNotice:
+    """Says `text` on stderr once `after_s` have passed without `done()` being called (a
+    first run's numba compile would otherwise be minutes of silence); `done()` returns the
+    seconds since the start and, if the notice was given, says how long it took."""
+
+    def __init__(self, text: str, after_s: float = 1.0) -> None:
+        self.text = text
+        self.started = time.perf_counter()
+        self.told = False
+        self._lock = threading.Lock()
+        self._timer = threading.Timer(after_s, self._tell)
+        self._timer.daemon = True
+        self._timer.start()
+
+    def _tell(self) -> None:
+        with self._lock:
+            self.told = True
+            print(self.text, file=sys.stderr, flush=True)
+
+    def done(self, finished: str = "done") -> float:
+        self._timer.cancel()
+        elapsed = time.perf_counter() - self.started
+        with self._lock:
+            if self.told:
+                print(f"  {finished} in {elapsed:.1f} s", file=sys.stderr, flush=True)
+            self.told = True  # once
+        return elapsed

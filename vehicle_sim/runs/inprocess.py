@@ -294,7 +294,8 @@ def run(
     noise: MeasurementNoise | None = None,
     disturbance: DisturbanceVariant | None = None,
 ) -> RunRecord:
-    """Integrate the closed loop for `duration_s`; `progress(steps_done)` every 1 % of the run.
+    """Integrate the closed loop for `duration_s`; `progress(steps_done)` after the first
+    step (which compiles the kernels, or loads numba's cache) and every 1 % of the run.
 
     With `noise`, every step's LOS measurement gets N(0, σ²) added, σ = [σ_ρ, σ_λ]. With
     `disturbance`, the vessels feel its scale·τ_w(t + phase_s) instead of τ_w(t).
@@ -309,7 +310,7 @@ def run(
     rec = Records.empty(steps, n, f, with_followers=True)
     chunk = max(1, steps // 100)
     while loop.k < steps:
-        loop.advance(min(chunk, steps - loop.k), rec, loop.k)
+        loop.advance(1 if loop.k == 0 else min(chunk, steps - loop.k), rec, loop.k)
         if progress is not None:
             progress(loop.k)
     t_s = np.arange(steps) * dt_s

@@ -12,6 +12,7 @@ from tqdm import tqdm
 
 from autopilot.gains import add_gains_option, gains_by_name
 from vehicle_sim.base.cli_common import (
+    SlowNotice,
     non_negative_float,
     output_dir,
     positive_int,
@@ -20,10 +21,16 @@ from vehicle_sim.base.cli_common import (
 from vehicle_sim.base.errors import ConfigError
 from vehicle_sim.output.recording import FormationRecorder
 from vehicle_sim.output.recording_options import add_recording_options, recorder_from_args
+from vehicle_sim.output.rerun_cli import RRD_NAME
 from vehicle_sim.output.run_output import fleet_metrics, write_metrics_json, write_trajectories_csv
 from vehicle_sim.plant.scenario_options import add_scenario_options, scenario_from_args
 from vehicle_sim.runs import batch, figures
 from vehicle_sim.runs.inprocess import MeasurementNoise, RunRecord, run
+
+COMPILE_NOTICE = (
+    "compiling the numba kernels: once per install (about 20 s idle, a minute or more on a "
+    "busy machine); later runs load them from the cache in under a second"
+)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -88,17 +95,24 @@ def _main(argv: list[str] | None) -> int:
         raise ConfigError("--vary needs --batch N")
     out = output_dir(args.out or Path("runs") / scenario.name)
     steps = round(args.duration / args.dt) + 1
-    bar = tqdm(total=steps, unit="step", disable=args.quiet, desc=scenario.name, file=sys.stderr)
-    done = [0]
+    compiling = SlowNotice(COMPILE_NOTICE)
+    bar: tqdm | None = None
+    compile_s = start = 0.0
 
     def progress(k: int) -> None:
-        bar.update(k - done[0])
-        done[0] = k
+        nonlocal bar, compile_s, start
+        if bar is None:  # the first step compiled the kernels (or loaded them from the cache)
+            compile_s = compiling.done("compiled, and cached for later runs,")
+            bar = tqdm(
+                total=steps, unit="step", disable=args.quiet, desc=scenario.name, file=sys.stderr
+            )
+            start = time.perf_counter()
+        bar.update(k - bar.n)
 
-    start = time.perf_counter()
     record = run(scenario, gains, args.duration, args.dt, progress=progress, noise=noise)
     wall = time.perf_counter() - start
-    bar.close()
+    if bar is not None:
+        bar.close()
     write_trajectories_csv(
         out / "trajectories.csv", record.t_s, record.vessel_ids, record.states, record.tau
     )
@@ -109,6 +123,7 @@ def _main(argv: list[str] | None) -> int:
         "duration_s": args.duration,
         "dt_s": args.dt,
         "wall_s": wall,
+        "compile_s": compile_s,
     }
     if noise.active:
         header["measurement_noise"] = {
@@ -120,7 +135,10 @@ def _main(argv: list[str] | None) -> int:
     _record(args, record, out)
     if not args.no_figures:
         figures.write_all(record, out)
-    print(f"{scenario.name}: {args.duration:g} s simulated in {wall:.2f} s wall -> {out}")
+    print(
+        f"{scenario.name}: {args.duration:g} s simulated in {wall:.2f} s wall "
+        f"(kernels ready in {compile_s:.2f} s) -> {out}"
+    )
     for m in metrics:
         print(
             f"  F{m.id} ({m.controller}) -> L{m.leader}: steady position error "
@@ -128,6 +146,10 @@ def _main(argv: list[str] | None) -> int:
             f"[{m.tau_u_range_after_10s_n[0]:.2f}, {m.tau_u_range_after_10s_n[1]:.2f}] N, "
             f"tau_r [{m.tau_r_range_after_10s_nm[0]:.2f}, {m.tau_r_range_after_10s_nm[1]:.2f}] N·m"
         )
+    if not args.no_figures:
+        print(f"  figures: {out / 'fig*.png'}")
+    if not args.no_rrd:
+        print(f"  recording: rerun {args.rrd or out / RRD_NAME}")
     return 0
 
 

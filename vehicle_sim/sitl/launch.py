@@ -46,7 +46,10 @@ from vehicle_sim.wire.faults import LinkFaults, ProcessAction, ProcessFault
 from vehicle_sim.wire.signing import generate_key_file, read_key_file
 from vehicle_sim.wire.sitl_protocol import GCS_ADDRESS, GCS_PORT_BASE, SIM_PORT_BASE
 
-READY_TIMEOUT_S = 30.0
+# A child's start-up (imports, a first run's numba compile) takes seconds idle and over a
+# minute on a loaded machine (a ground station measured > 30 s at load average 30): these
+# bound a broken child only.
+READY_TIMEOUT_S = 300.0
 RRD_PARTS = ("sim.rrd", "gcs.rrd")  # the simulator's and the ground station's, merged
 
 
@@ -86,7 +89,9 @@ def parser() -> argparse.ArgumentParser:
         help="the ground station's live table and prompt in this terminal (default: it runs "
         "headless, recording DIR/gcs.tlog); quitting it ends the run",
     )
-    p.add_argument("--autopilot-timeout", type=positive_float, default=1.0)
+    p.add_argument(
+        "--autopilot-timeout", type=positive_float, default=None, help="see asv-sim (1 / 3 s)"
+    )
     add_spin_option(p)
     keys = p.add_mutually_exclusive_group()
     keys.add_argument(
@@ -308,8 +313,7 @@ def sim_argv(args: argparse.Namespace, out: Path) -> list[str]:
         str(args.duration),
         "--port-base",
         str(args.sim_port_base),
-        "--autopilot-timeout",
-        str(args.autopilot_timeout),
+        *(["--autopilot-timeout", str(args.autopilot_timeout)] if args.autopilot_timeout else []),
         "--out",
         str(out),
         "--wait-armed",

@@ -25,7 +25,13 @@ from vehicle_sim.output.recording_options import add_recording_options, recorder
 from vehicle_sim.output.run_output import TrajectoryWriter
 from vehicle_sim.plant.scenario_options import add_scenario_options, scenario_from_args
 from vehicle_sim.sitl.sim_link import SimLink
-from vehicle_sim.sitl.simulator import ClockConfig, Simulator
+from vehicle_sim.sitl.simulator import (
+    LOCKSTEP_AUTOPILOT_TIMEOUT_S,
+    REALTIME_AUTOPILOT_TIMEOUT_S,
+    ClockConfig,
+    Simulator,
+    default_autopilot_timeout_s,
+)
 from vehicle_sim.wire.faults import LinkFaults
 from vehicle_sim.wire.sitl_protocol import SIM_PORT_BASE
 
@@ -48,11 +54,16 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--autopilot-timeout",
         type=positive_float,
-        default=1.0,
-        help="s without actuator frames before a vessel gets zero thrust (1)",
+        default=None,
+        help="s without actuator frames before a vessel gets zero thrust "
+        f"({LOCKSTEP_AUTOPILOT_TIMEOUT_S:g} in lockstep, "
+        f"{REALTIME_AUTOPILOT_TIMEOUT_S:g} in real time)",
     )
     p.add_argument(
-        "--connect-timeout", type=positive_float, default=30.0, help="s to wait for autopilots (30)"
+        "--connect-timeout",
+        type=positive_float,
+        default=ClockConfig.connect_timeout_s,
+        help=f"s to wait for autopilots ({ClockConfig.connect_timeout_s:g})",
     )
     p.add_argument(
         "--wait-armed",
@@ -85,7 +96,7 @@ def _main(argv: list[str] | None) -> int:
         duration_s=args.duration,
         lockstep=not args.realtime,
         speed=args.speed,
-        autopilot_timeout_s=args.autopilot_timeout,
+        autopilot_timeout_s=args.autopilot_timeout or default_autopilot_timeout_s(args.realtime),
         connect_timeout_s=args.connect_timeout,
         wait_armed=args.wait_armed,
     )

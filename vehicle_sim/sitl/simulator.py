@@ -35,6 +35,18 @@ log = logging.getLogger("asv-sim")
 ON_STEPS_EVERY_S = 1.0  # wall s between calls of Simulator.run's on_steps (see run)
 
 
+# How long a vessel may send no controls before it gets zero thrust. Lockstep resends a
+# state whose controls are lost, so there the timeout is only for a dead autopilot; in real
+# time a busy machine delays them: measured at load average 30 on 2 cores (2 busy loops
+# beside the stack), up to 2.2 s between two controls of one vessel (scripts/load.py).
+LOCKSTEP_AUTOPILOT_TIMEOUT_S = 1.0
+REALTIME_AUTOPILOT_TIMEOUT_S = 3.0
+
+
+def default_autopilot_timeout_s(realtime: bool) -> float:
+    return REALTIME_AUTOPILOT_TIMEOUT_S if realtime else LOCKSTEP_AUTOPILOT_TIMEOUT_S
+
+
 @dataclass(frozen=True)
 class ClockConfig:
     """How the simulator's clock runs: step, duration, lockstep or real time, timeouts."""
@@ -44,7 +56,7 @@ class ClockConfig:
     lockstep: bool = True
     speed: float = 1.0  # real-time mode: simulated seconds per wall second
     autopilot_timeout_s: float = 1.0
-    connect_timeout_s: float = 30.0
+    connect_timeout_s: float = 300.0  # a first run compiles: over a minute when loaded
     wait_armed: bool = False  # step 0 only once every autopilot's HEARTBEAT says armed
     resend_min_s: float = 0.005  # lockstep: earliest resend of a state not answered
 
@@ -220,8 +232,9 @@ class Simulator:
                     self._exchange_lockstep(t_usec, tau, sent_s, frames)
                 else:
                     next_wall = start + (k + 1) * c.dt_s / c.speed
-                    while (remaining := next_wall - time.monotonic()) > 0:
-                        for rec in self.link.poll(remaining):
+                    while True:  # read at least once: a simulator behind schedule still hears
+                        remaining = next_wall - time.monotonic()
+                        for rec in self.link.poll(max(remaining, 0.0)):
                             if rec.actuators is not None:
                                 a = rec.actuators
                                 latest[rec.index] = a.tau if a.armed else 0.0
@@ -232,6 +245,8 @@ class Simulator:
                                 )
                                 self.result.longest_gap_s[vid] = gap
                                 last_rx[rec.index] = rx
+                        if remaining <= 0:
+                            break
                     now = time.monotonic()
                     for i in range(n):
                         stale = now - last_rx[i] > c.autopilot_timeout_s
@@ -243,7 +258,7 @@ class Simulator:
                 self.tau[k] = tau
                 self.done = k + 1
                 x = self.dynamics.rk4_step(k * c.dt_s, x, tau, c.dt_s)
-                if progress is not None and (k + 1) % chunk == 0:
+                if progress is not None and ((k + 1) % chunk == 0 or k + 1 == self.steps):
                     progress(k + 1, self.steps)
                 now = time.monotonic()
                 if on_steps is not None and now - handed_s >= ON_STEPS_EVERY_S:
