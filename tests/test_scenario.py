@@ -223,6 +223,35 @@ def test_cli_bad_scenario_files(tmp_path, bad_files, case, needle):
 
 
 @pytest.mark.parametrize(
+    ("data", "needle"),
+    [
+        (("name = 'caf\xe9'\n" + LEADER).encode("latin-1"), "not UTF-8"),
+        (bytes(range(256)), "not UTF-8"),
+        (LEADER.replace("north_m = 4.0", "north_m = 1e300").encode(), "within ±1e+06"),
+    ],
+)
+def test_cli_scenario_files_that_are_not_text_or_not_plausible(tmp_path, data, needle):
+    path = tmp_path / "bad.toml"
+    path.write_bytes(data)
+    proc = asv_run("--scenario", str(path), "--out", str(tmp_path / "o"), cwd=tmp_path)
+    assert_user_error(proc, needle)
+    assert not (tmp_path / "o").exists()  # nothing written for a run that never started
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (("--dt", "200", "--duration", "5"), "above 0.05 s"),
+        (("--dt", "0.05", "--duration", "0.01"), "longer than"),
+    ],
+)
+def test_cli_dt_too_large_is_refused(tmp_path, args, needle):
+    proc = asv_run(*args, "--out", str(tmp_path / "o"), cwd=tmp_path)
+    assert_user_error(proc, needle)
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(
     "args", [("--dt", "0"), ("--duration", "-1"), ("--dt", "nan"), ("--duration", "abc")]
 )
 def test_cli_bad_numbers_are_argparse_errors(tmp_path, args):

@@ -110,6 +110,11 @@ def shipped_scenarios() -> list[str]:
     return sorted(p.name[:-5] for p in files.iterdir() if p.name.endswith(".toml"))
 
 
+# Every number of a scenario (m, m/s, deg, N, N·m) lies within ±MAX_ABS_NUMBER: a local
+# NED frame of 1000 km is far beyond a formation's, and 1e300 m overflows the geometry.
+MAX_ABS_NUMBER = 1e6
+
+
 def load_scenario(name_or_path: str) -> Scenario:
     """A shipped scenario by name (e.g. "paper-line") or a TOML file by path."""
     path = FsPath(name_or_path)
@@ -118,6 +123,8 @@ def load_scenario(name_or_path: str) -> Scenario:
             text = path.read_text(encoding="utf-8")
         except OSError as exc:
             raise ConfigError(f"cannot read scenario file {name_or_path}: {exc.strerror}") from None
+        except UnicodeDecodeError:
+            raise ConfigError(f"scenario file {name_or_path} is not UTF-8 text (TOML)") from None
         return parse_scenario(text, source=str(path))
     if name_or_path in shipped_scenarios():
         text = (resources.files("vehicle_sim.scenarios") / f"{name_or_path}.toml").read_text()
@@ -159,6 +166,8 @@ class _Parser:
             raise self.fail(where, f"{key} must be a number, got {value!r}")
         if not math.isfinite(value):
             raise self.fail(where, f"{key} must be finite, got {value!r}")
+        if abs(value) > MAX_ABS_NUMBER:
+            raise self.fail(where, f"{key} must be within ±{MAX_ABS_NUMBER:g}, got {value!r}")
         return float(value)
 
     def flag(self, doc: dict[str, Any], key: str, where: str, default: bool) -> bool:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 
 from vehicle_sim.base.cli_common import positive_float
+from vehicle_sim.base.errors import ConfigError
 from vehicle_sim.plant.scenario import (
     ControllerKind,
     Scenario,
@@ -36,8 +37,20 @@ def add_scenario_options(
         )
 
 
+# The controller's filters are integrated by explicit Euler at the step: stable for
+# dt < 2γ (γ1 = 0.03 s by default: 0.06 s); the paper and every result here use 0.01 s.
+MAX_DT_S = 0.05
+
+
 def scenario_from_args(args: argparse.Namespace) -> Scenario:
-    """The scenario named by --scenario, with --controller applied if given."""
+    """The scenario named by --scenario, with --controller applied if given; --dt checked
+    against MAX_DT_S and --duration."""
+    if args.dt > MAX_DT_S:
+        raise ConfigError(
+            f"--dt {args.dt:g} s is above {MAX_DT_S:g} s (the controller's Euler steps)"
+        )
+    if getattr(args, "duration", None) is not None and args.dt > args.duration:
+        raise ConfigError(f"--dt {args.dt:g} s is longer than --duration {args.duration:g} s")
     scenario = load_scenario(args.scenario)
     if getattr(args, "controller", None):
         scenario = scenario.with_controller(controller_kind(args.controller))

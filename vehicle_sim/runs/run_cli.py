@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 from tqdm import tqdm
 
 from autopilot.gains import add_gains_option, gains_by_name
@@ -113,6 +114,17 @@ def _main(argv: list[str] | None) -> int:
     wall = time.perf_counter() - start
     if bar is not None:
         bar.close()
+    finite = np.isfinite(record.states).all(axis=(1, 2))
+    if not finite.all():  # a failed run: what came before is kept, and said
+        k = int(np.argmin(finite))
+        ids, t = record.vessel_ids, record.t_s
+        write_trajectories_csv(
+            out / "trajectories.csv", t[:k], ids, record.states[:k], record.tau[:k]
+        )
+        failed = f"the state became non-finite at t = {t[k]:g} s (step {k}): the run diverged"
+        write_metrics_json(out / "metrics.json", {"scenario": scenario.name, "failed": failed}, [])
+        print(f"asv-run: {scenario.name}: {failed}; steps before it in {out}", file=sys.stderr)
+        return 1
     write_trajectories_csv(
         out / "trajectories.csv", record.t_s, record.vessel_ids, record.states, record.tau
     )
