@@ -44,6 +44,7 @@ import json
 import logging
 import math
 import os
+import re
 import struct
 import time
 from collections import OrderedDict
@@ -113,9 +114,12 @@ def open_session(cfg: BusConfig) -> zenoh.Session:
     try:
         return zenoh.open(_config(cfg))
     except zenoh.ZError as exc:
-        raise ConfigError(
-            f"cannot open the Zenoh session ({cfg.listen or cfg.connect}): {exc}"
-        ) from None
+        endpoints = ", ".join(cfg.listen or cfg.connect)
+        if "Address already in use" in str(exc):
+            reason = "address already in use (another stack on these ports? --zenoh-port-base)"
+        else:  # Zenoh's text, without the Rust source locations it carries
+            reason = re.sub(r"\s+at /\S+:\d+\.?", "", str(exc)).replace("\n", " ")
+        raise ConfigError(f"cannot open the Zenoh session on {endpoints}: {reason}") from None
 
 
 class FleetBus:

@@ -112,3 +112,24 @@ def write_metrics_json(
     doc = {**header, "followers": [m.as_dict() for m in followers]}
     path.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
     return doc
+
+
+# What asv-run and asv-sitl write into a run directory (figures, recording parts, logs):
+# removed when a new run starts there, so that no file of an earlier run is taken for its.
+RUN_OUTPUTS = (
+    "metrics.json",
+    "trajectories.csv",
+    "fig*.png",
+    "*.rrd",
+    "*.log",
+    "sim_status.json",
+    "gcs.tlog",
+)
+
+
+def clear_stale_outputs(out: Path) -> list[str]:
+    """Delete the files of an earlier run in `out` (RUN_OUTPUTS only); their names."""
+    stale = sorted({p for pattern in RUN_OUTPUTS for p in out.glob(pattern) if p.is_file()})
+    for p in stale:
+        p.unlink()
+    return [p.name for p in stale]

@@ -23,7 +23,12 @@ from vehicle_sim.base.errors import ConfigError
 from vehicle_sim.output.recording import FormationRecorder
 from vehicle_sim.output.recording_options import add_recording_options, recorder_from_args
 from vehicle_sim.output.rerun_cli import RRD_NAME
-from vehicle_sim.output.run_output import fleet_metrics, write_metrics_json, write_trajectories_csv
+from vehicle_sim.output.run_output import (
+    clear_stale_outputs,
+    fleet_metrics,
+    write_metrics_json,
+    write_trajectories_csv,
+)
 from vehicle_sim.plant.scenario_options import add_scenario_options, scenario_from_args
 from vehicle_sim.runs import batch, figures
 from vehicle_sim.runs.inprocess import MeasurementNoise, RunRecord, run
@@ -95,6 +100,7 @@ def _main(argv: list[str] | None) -> int:
     if args.vary:
         raise ConfigError("--vary needs --batch N")
     out = output_dir(args.out or Path("runs") / scenario.name)
+    clear_stale_outputs(out)
     steps = round(args.duration / args.dt) + 1
     compiling = SlowNotice(COMPILE_NOTICE)
     bar: tqdm | None = None

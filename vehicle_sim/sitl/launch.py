@@ -29,6 +29,7 @@ from tqdm import tqdm
 from autopilot.bus import ZENOH_PORT_BASE
 from autopilot.gains import add_gains_option
 from vehicle_sim.base.cli_common import (
+    SlowNotice,
     add_spin_option,
     output_dir,
     port_number,
@@ -37,7 +38,12 @@ from vehicle_sim.base.cli_common import (
 )
 from vehicle_sim.base.errors import ConfigError
 from vehicle_sim.output.rerun_cli import RRD_NAME, merge_recordings
-from vehicle_sim.output.run_output import fleet_metrics, read_trajectories_csv, write_metrics_json
+from vehicle_sim.output.run_output import (
+    clear_stale_outputs,
+    fleet_metrics,
+    read_trajectories_csv,
+    write_metrics_json,
+)
 from vehicle_sim.plant.scenario import (
     Scenario,
 )
@@ -154,6 +160,7 @@ class Stack:
         self.lines: dict[str, list[str]] = {}  # stdout lines of the piped children
         self.events: dict[str, threading.Event] = {}
         self.killed: set[str] = set()  # children killed on purpose (fault injection)
+        self.started = False  # the simulator has reported steps: a run to record
         self._logs: list[IO[str]] = []
 
     def start(
@@ -431,13 +438,18 @@ def _main(argv: list[str] | None) -> int:
         if f.vessel_id not in scenario.index:
             raise ConfigError(f"--{f.action.value}: no vessel {f.vessel_id} in {scenario.name}")
     out = output_dir(args.out or Path("runs") / f"sitl-{scenario.name}").resolve()
+    clear_stale_outputs(out)
     _prepare_signing(args)
     stack = Stack(out)
     try:
         return _run(args, scenario, out, stack, process_faults)
     finally:
         stack.stop()
-        _merge_recordings(out)
+        if stack.started:
+            _merge_recordings(out)
+        else:  # a run that never started leaves no recording
+            for name in RRD_PARTS:
+                (out / name).unlink(missing_ok=True)
 
 
 def _merge_recordings(out: Path) -> None:
@@ -469,35 +481,51 @@ def _run(
         file=sys.stderr,
     )
     shown = 0
-    while sim.poll() is None:
-        if failure := stack.failed():
-            bar.close()
-            raise ConfigError(f"{failure[0]} failed: {failure[1]}")
-        if args.gcs and gcs.poll() is not None:
-            raise KeyboardInterrupt  # the user quit the ground station: the run ends as on Ctrl-C
-        stack.events["sim"].wait(0.2)
-        stack.events["sim"].clear()
-        progress = [line for line in stack.lines["sim"][-5:] if line.startswith("PROGRESS")]
-        if progress:
-            k = int(progress[-1].split()[1])
-            bar.update(k - shown)
-            shown = k
-        schedule.tick(shown * args.dt)
+    starting = SlowNotice(
+        f"starting {len(scenario.vessels)} autopilots and arming them (a first run compiles "
+        "their numba kernels: about 20 s idle, minutes on a busy machine; later runs start "
+        "in seconds)",
+        after_s=5.0,
+    )
+    interrupted = False
+    try:
+        while sim.poll() is None:
+            if failure := stack.failed():
+                bar.close()
+                raise ConfigError(f"{failure[0]} failed: {failure[1]}")
+            if args.gcs and gcs.poll() is not None:
+                raise KeyboardInterrupt  # the user quit the ground station: as on Ctrl-C
+            stack.events["sim"].wait(0.2)
+            stack.events["sim"].clear()
+            progress = [line for line in stack.lines["sim"][-5:] if line.startswith("PROGRESS")]
+            if progress:
+                k = int(progress[-1].split()[1])
+                stack.started = True
+                starting.done("started")
+                bar.update(k - shown)
+                shown = k
+            schedule.tick(shown * args.dt)
+    except KeyboardInterrupt:
+        interrupted = True  # the metrics of the run so far are still written, marked so
     bar.close()
-    if sim.returncode != 0:
+    if not interrupted and sim.returncode != 0:
         raise ConfigError(f"simulator failed: {stack.failed() or sim.returncode}")
     stack.stop()
+    if interrupted and not stack.started:
+        raise KeyboardInterrupt
     t, ids, states, tau = read_trajectories_csv(out / "trajectories.csv")
-    status = json.loads((out / "sim_status.json").read_text(encoding="utf-8"))
+    status_path = out / "sim_status.json"
+    status = json.loads(status_path.read_text(encoding="utf-8")) if status_path.exists() else {}
     metrics = fleet_metrics(scenario, t, ids, states, tau)
     header = {
         "scenario": scenario.name,
         "gains": args.gains,
         "duration_s": args.duration,
         "dt_s": args.dt,
-        "wall_s": status["wall_s"],
-        "real_time_factor": status["real_time_factor"],
+        "wall_s": status.get("wall_s"),
+        "real_time_factor": status.get("real_time_factor"),
         "lockstep": not args.realtime,
+        "interrupted": interrupted,
         "faults": {
             "link": args.link_faults,
             "zenoh": args.zenoh_faults,
@@ -507,6 +535,9 @@ def _run(
         },
     }
     write_metrics_json(out / "metrics.json", header, metrics)
+    if interrupted:
+        print(f"{scenario.name} (SITL): interrupted at {t[-1]:.1f} s simulated -> {out}")
+        raise KeyboardInterrupt
     print(
         f"{scenario.name} (SITL, {'real time' if args.realtime else 'lockstep'}): "
         f"{t[-1]:.0f} s simulated at {status['real_time_factor']:.1f}x real time -> {out}"
