@@ -337,8 +337,10 @@ class VesselAutopilot:
             latest = self.bus.latest
             if latest is None or not self.bus.leader_alive:
                 return None
-            # lost when its newest position is leader_timeout_s old in wall time and in
-            # simulated time: a stack that stalled as a whole (a busy machine) has lost nothing
+            # lost when its newest position is leader_timeout_s old in wall time while the
+            # simulation went on: leader_timeout_s of simulated time in real time, more than
+            # two steps in lockstep (where a frozen leader slows every follower's step to
+            # lockstep_wait_s). A stack that stalled as a whole (a busy machine) lost nothing.
             age = time.monotonic() - latest.received_monotonic_s
             self.oldest_leader_sample_s = max(self.oldest_leader_sample_s, age)
             simulated_age_s = (
@@ -346,7 +348,10 @@ class VesselAutopilot:
                 if latest.time_usec == HELLO_TIME_USEC
                 else (time_usec - latest.time_usec) / 1e6
             )
-            if min(age, simulated_age_s) >= self.config.leader_timeout_s:
+            went_on_s = (
+                2.0 * self.config.dt_s if self.config.lockstep else self.config.leader_timeout_s
+            )
+            if age >= self.config.leader_timeout_s and simulated_age_s > went_on_s:
                 return None
             sample = latest
             self.stale_measurements += 1

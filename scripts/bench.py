@@ -20,8 +20,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import resource
 import socket
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -394,6 +396,44 @@ def in_child(name: str, quick: bool) -> dict[str, float]:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
+# --- what a user waits for: the first run's compile and the whole asv-run process ---------
+
+
+def _asv_run(out: Path, env: dict[str, str], *extra: str) -> tuple[float, dict]:
+    """Wall time of a whole `asv-run --scenario paper-line` process; its metrics.json."""
+    cmd = [sys.executable, "-m", "vehicle_sim.runs.run_cli", "--scenario", "paper-line"]
+    start = time.perf_counter()
+    subprocess.run(
+        [*cmd, "--out", str(out), "--quiet", *extra], check=True, env=env, capture_output=True
+    )
+    wall = time.perf_counter() - start
+    return wall, json.loads((out / "metrics.json").read_text(encoding="utf-8"))
+
+
+def bench_first_run_and_process(quick: bool) -> dict[str, object]:
+    """Time to the first step from an empty numba cache (the first run on a machine) and
+    from a warm one, both from metrics.json's compile_s; the whole-process wall time of a
+    warm `asv-run --scenario paper-line --out DIR` with figures and recording, and without
+    (median of 3 or 5)."""
+    repeat = 3 if quick else 5
+    with tempfile.TemporaryDirectory() as tmp:
+        env = {**os.environ, "NUMBA_CACHE_DIR": str(Path(tmp) / "numba"), "RERUN_ANALYTICS": "0"}
+        cold_wall, cold = _asv_run(Path(tmp) / "cold", env, "--duration", "1", "--no-figures")
+        _, warm = _asv_run(Path(tmp) / "warm", env, "--duration", "1", "--no-figures")
+        full = [_asv_run(Path(tmp) / f"full{k}", env)[0] for k in range(repeat)]
+        bare = [
+            _asv_run(Path(tmp) / f"bare{k}", env, "--no-figures", "--no-rrd")[0]
+            for k in range(repeat)
+        ]
+    return {
+        "cold_first_step_s": cold["compile_s"],
+        "cold_process_s": cold_wall,
+        "warm_first_step_s": warm["compile_s"],
+        "asv_run_process_s": statistics.median(full),
+        "asv_run_process_bare_s": statistics.median(bare),
+    }
+
+
 # --- the UDP floor and the SITL stack --------------------------------------------------------
 
 
@@ -543,6 +583,8 @@ def main() -> int:
     results["us_per_vessel_step"] = per_step
     results["us_per_vessel_step_unrecorded"] = unrecorded
     results["in_process_wall"] = fleet_wall
+    print("first run (empty numba cache) and whole asv-run processes ...", file=sys.stderr)
+    results.update(bench_first_run_and_process(args.quick))
     trips = 500 if args.quick else 2000
     results["udp_floor_us_p50"] = bench_udp_floor(trips, spin=False)
     results["udp_floor_spin_us_p50"] = bench_udp_floor(trips, spin=True)
@@ -584,6 +626,22 @@ def print_table(r: dict) -> None:
             ">= 20x",
         ),
     ]
+    rows.append(
+        (
+            "time to the first step, empty / warm numba cache (s)",
+            f"{r['cold_first_step_s']:.1f} / {r['warm_first_step_s']:.2f}"
+            f" (cold process {r['cold_process_s']:.1f} s)",
+            "",
+        )
+    )
+    rows.append(
+        (
+            "asv-run paper-line, whole process, warm (s)",
+            f"{r['asv_run_process_s']:.2f} with figures and recording,"
+            f" {r['asv_run_process_bare_s']:.2f} without",
+            "< 1.5 (issue 15)",
+        )
+    )
     for n, rtf in r["in_process_rtf"].items():
         rows.append(
             (

@@ -304,3 +304,27 @@ def test_sim_port_already_in_use(tmp_path, program):
     for log in out.glob("*.log"):
         assert "Traceback" not in read_text(log), log.name
     assert not left, f"processes left behind: {left}"
+    assert not list(out.glob("*.rrd")), "a run that never started left a recording"
+    assert "recording:" not in result.stdout
+
+
+def test_zenoh_port_already_in_use(tmp_path):
+    """Another process on a vessel's Zenoh port: one line naming it (no Rust source paths),
+    exit code 2, no recording."""
+    ports = port_plan(N)
+    out = tmp_path / "run"
+    blocker = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    try:
+        blocker.bind(("127.0.0.1", ports.zenoh_base))
+        blocker.listen()
+        with bounded_run(sitl_command(out, 5, ports), 300.0) as result:
+            left = wait_no_leftovers([str(ports.sim_base), str(ports.zenoh_base)], result.pgid)
+    finally:
+        blocker.close()
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    assert "address already in use" in lines[0] and str(ports.zenoh_base) in lines[0]
+    assert ".rs:" not in lines[0]
+    assert not list(out.glob("*.rrd")) and "recording:" not in result.stdout
+    assert not left, f"processes left behind: {left}"

@@ -6,10 +6,13 @@ from __future__ import annotations
 import argparse
 import uuid
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from vehicle_sim.output.recording import FormationRecorder
 from vehicle_sim.output.rerun_cli import RRD_NAME
 from vehicle_sim.plant.scenario import Scenario
+
+if TYPE_CHECKING:
+    from vehicle_sim.output.recording import FormationRecorder
 
 
 def add_recording_options(p: argparse.ArgumentParser) -> None:
@@ -37,6 +40,8 @@ def recorder_from_args(
     --rrd (default out/formation.rrd); None with --no-rrd and no --spawn."""
     if args.no_rrd and not args.spawn:
         return None
+    from vehicle_sim.output.recording import FormationRecorder  # rerun: only when recording
+
     return FormationRecorder(
         None if args.no_rrd else args.rrd or out / RRD_NAME,
         scenario,

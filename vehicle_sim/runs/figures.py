@@ -15,9 +15,14 @@ from vehicle_sim.runs.inprocess import RunRecord
 
 def _save(fig: plt.Figure, path: Path) -> Path:
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")  # the legends outside the axes included
     plt.close(fig)
     return path
+
+
+def _legend(ax: plt.Axes, **kwargs: object) -> None:
+    """The legend outside the axes, to their right: it covers no data."""
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, **kwargs)
 
 
 def _rows(record: RunRecord) -> dict[int, int]:
@@ -45,7 +50,7 @@ def trajectories(record: RunRecord, path: Path) -> Path:
     ax.set_ylabel("north x (m)")
     ax.set_aspect("equal")
     ax.grid(alpha=0.3)
-    ax.legend()
+    _legend(ax)
     ax.set_title(f"{record.scenario.name}: formation trajectories")
     return _save(fig, path)
 
@@ -63,7 +68,7 @@ def nn_approximation(record: RunRecord, channel: int, path: Path) -> Path:
         ax.set_ylim(lo - pad, hi + pad)
         ax.set_ylabel(f"F{record.follower_ids[j]} ({unit})")
         ax.grid(alpha=0.3)
-    axes[0, 0].legend(loc="upper right")
+    _legend(axes[0, 0])
     axes[0, 0].set_title(f"NN approximation of the uncertain dynamics in {name}")
     axes[-1, 0].set_xlabel("t (s)")
     return _save(fig, path)
@@ -81,7 +86,7 @@ def control_efforts(record: RunRecord, path: Path) -> Path:
     b.set_xlabel("t (s)")
     for ax in (a, b):
         ax.grid(alpha=0.3)
-    a.legend(ncol=4)
+    _legend(a)
     a.set_title("Control efforts of the followers")
     return _save(fig, path)
 
@@ -98,7 +103,7 @@ def _state_plot(record: RunRecord, column: int, ylabel: str, title: str, path: P
     ax.set_xlabel("t (s)")
     ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
-    ax.legend(ncol=5)
+    _legend(ax)
     ax.set_title(title)
     return _save(fig, path)
 
@@ -114,7 +119,7 @@ def formation_errors(record: RunRecord, path: Path) -> Path:
     ax.set_xlabel("t (s)")
     ax.set_ylabel("position error (m)")
     ax.grid(alpha=0.3, which="both")
-    ax.legend()
+    _legend(ax)
     ax.set_title("Formation position error")
     return _save(fig, path)
 
@@ -133,7 +138,7 @@ def law_comparison(records: dict[str, RunRecord], path: Path) -> Path:
         ax.set_yscale("log")
         ax.set_ylabel(f"F{first.follower_ids[j]} error (m)")
         ax.grid(alpha=0.3, which="both")
-    axes[0, 0].legend(loc="upper right")
+    _legend(axes[0, 0])
     axes[0, 0].set_title(f"{first.scenario.name}: formation position error")
     axes[-1, 0].set_xlabel("t (s)")
     return _save(fig, path)
@@ -161,7 +166,7 @@ def steady_error_sweep(
     a.set_yscale("log")
     a.set_ylabel("steady position error (m RMS)")
     a.grid(alpha=0.3, which="both")
-    a.legend()
+    _legend(a)
     a.set_title(title)
     b.set_ylabel("saturated fraction\nafter 10 s (max)")
     b.set_ylim(-0.05, 1.05)

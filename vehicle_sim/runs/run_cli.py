@@ -7,6 +7,7 @@ import math
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from tqdm import tqdm
@@ -20,7 +21,6 @@ from vehicle_sim.base.cli_common import (
     run_main,
 )
 from vehicle_sim.base.errors import ConfigError
-from vehicle_sim.output.recording import FormationRecorder
 from vehicle_sim.output.recording_options import add_recording_options, recorder_from_args
 from vehicle_sim.output.rerun_cli import RRD_NAME
 from vehicle_sim.output.run_output import (
@@ -30,8 +30,10 @@ from vehicle_sim.output.run_output import (
     write_trajectories_csv,
 )
 from vehicle_sim.plant.scenario_options import add_scenario_options, scenario_from_args
-from vehicle_sim.runs import batch, figures
 from vehicle_sim.runs.inprocess import MeasurementNoise, RunRecord, run
+
+if TYPE_CHECKING:
+    from vehicle_sim.output.recording import FormationRecorder
 
 COMPILE_NOTICE = (
     "compiling the numba kernels: once per install (about 20 s idle, a minute or more on a "
@@ -96,6 +98,8 @@ def _main(argv: list[str] | None) -> int:
     gains = gains_by_name(args.gains)
     noise = MeasurementNoise(args.noise_rho_m, math.radians(args.noise_lambda_deg), args.seed)
     if args.batch is not None:
+        from vehicle_sim.runs import batch  # imported only for a batch (as are figures, rerun)
+
         return batch.main(args, scenario, gains, noise)
     if args.vary:
         raise ConfigError("--vary needs --batch N")
@@ -152,6 +156,8 @@ def _main(argv: list[str] | None) -> int:
     write_metrics_json(out / "metrics.json", header, metrics)
     _record(args, record, out)
     if not args.no_figures:
+        from vehicle_sim.runs import figures  # matplotlib: only when drawing
+
         figures.write_all(record, out)
     print(
         f"{scenario.name}: {args.duration:g} s simulated in {wall:.2f} s wall "
