@@ -118,6 +118,12 @@ def test_launcher_lockstep_matches_inprocess_runner(tmp_path, record_property):
         )
 
 
+# A cold start compiles the kernels in every process at once: about 20 s idle, 6.5 min
+# measured at load average 20-40 (scripts/load.py beside other work). A bound only.
+COLD_START_TIMEOUT_S = 1200.0
+
+
+@pytest.mark.timeout(COLD_START_TIMEOUT_S + 300)
 def test_cold_start_lockstep_matches_inprocess_runner(tmp_path):
     """A fresh install (CI's first run) has no compiled-kernel cache: each autopilot's
     first control step then compiles for seconds. In lockstep that must not change the
@@ -127,7 +133,7 @@ def test_cold_start_lockstep_matches_inprocess_runner(tmp_path):
     out = tmp_path / "run"
     env = {**ENV, "NUMBA_CACHE_DIR": str(tmp_path / "empty-jit-cache")}
     cmd = sitl_command(out, duration, ports)
-    with bounded_run(cmd, LAUNCHER_TIMEOUT_S, env=env) as result:
+    with bounded_run(cmd, COLD_START_TIMEOUT_S, env=env) as result:
         assert_clean_exit(result, out)
     t, ids, states, _ = read_trajectories_csv(out / "trajectories.csv")
     ref = inprocess.run(SCENARIO, gains_by_name("default"), duration, 0.01)
@@ -322,9 +328,10 @@ def test_zenoh_port_already_in_use(tmp_path):
     finally:
         blocker.close()
     assert result.returncode == 2, result.stderr
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1, result.stderr
+    # (the launcher may first have said what it waits for: the autopilots start slowly)
+    lines = [line for line in result.stderr.strip().splitlines() if "error" in line]
+    assert len(lines) == 1 and result.stderr.strip().endswith(lines[0]), result.stderr
     assert "address already in use" in lines[0] and str(ports.zenoh_base) in lines[0]
-    assert ".rs:" not in lines[0]
+    assert ".rs:" not in lines[0] and "Traceback" not in result.stderr
     assert not list(out.glob("*.rrd")) and "recording:" not in result.stdout
     assert not left, f"processes left behind: {left}"

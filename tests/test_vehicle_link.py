@@ -434,8 +434,13 @@ def test_mavproxy_detects_arms_commands_and_sets_parameters(tmp_path: Path, sitl
             "PARAM_VALUE",
             lambda m: m.param_id == "FORM_RANGE_M" and m.param_value == 4.0,
         )
-        at = mavproxy.send("param show FORM_RANGE_M")
-        assert mavproxy.wait("FORM_RANGE_M", after=at).split()[-1] == "4.0"
+        # MAVProxy shows the value it holds: on a loaded machine it may not have taken the
+        # PARAM_VALUE that the test's socket already saw (seen: "2.0"), so ask until it has
+        shown, deadline = "", time.monotonic() + 60.0
+        while shown != "4.0" and time.monotonic() < deadline:
+            at = mavproxy.send("param show FORM_RANGE_M")
+            shown = mavproxy.wait("FORM_RANGE_M", after=at).split()[-1]
+        assert shown == "4.0", f"MAVProxy shows FORM_RANGE_M {shown}"
         deadline = time.monotonic() + 60.0
         while time.monotonic() < deadline and abs(_range_m(gcs) - 4.0) > 0.5:
             pass

@@ -36,8 +36,8 @@ if TYPE_CHECKING:
     from vehicle_sim.output.recording import FormationRecorder
 
 COMPILE_NOTICE = (
-    "compiling the numba kernels: once per install (about 20 s idle, a minute or more on a "
-    "busy machine); later runs load them from the cache in under a second"
+    "compiling the numba kernels (once per install: about 20 s idle, a minute or more on a "
+    "busy machine; later runs load them from the cache in under a second)"
 )
 
 
@@ -106,14 +106,14 @@ def _main(argv: list[str] | None) -> int:
     out = output_dir(args.out or Path("runs") / scenario.name)
     clear_stale_outputs(out)
     steps = round(args.duration / args.dt) + 1
-    compiling = SlowNotice(COMPILE_NOTICE)
+    compiling = SlowNotice(COMPILE_NOTICE, after_s=3.0)  # a warm cache loads well before
     bar: tqdm | None = None
     compile_s = start = 0.0
 
     def progress(k: int) -> None:
         nonlocal bar, compile_s, start
         if bar is None:  # the first step compiled the kernels (or loaded them from the cache)
-            compile_s = compiling.done("compiled, and cached for later runs,")
+            compile_s = compiling.done("kernels ready")
             bar = tqdm(
                 total=steps, unit="step", disable=args.quiet, desc=scenario.name, file=sys.stderr
             )
