@@ -457,7 +457,7 @@ def _merge_recordings(out: Path) -> None:
     child: whatever exists); a failed merge keeps the parts and says so."""
     result = merge_recordings([out / name for name in RRD_PARTS], out / RRD_NAME)
     if result.ok:
-        print(f"  recording: {result.text}")
+        print(f"  recording: {result.text}; open it: rerun {out / RRD_NAME}")
     else:
         print(f"asv-sitl: warning: {result.text}", file=sys.stderr)
 
