@@ -122,6 +122,7 @@ class SlowNotice:
         self.text = text
         self.started = time.perf_counter()
         self.told = False
+        self.elapsed_s: float | None = None
         self._lock = threading.Lock()
         self._timer = threading.Timer(after_s, self._tell)
         self._timer.daemon = True
@@ -133,10 +134,12 @@ class SlowNotice:
             print(self.text, file=sys.stderr, flush=True)
 
     def done(self, finished: str = "done") -> float:
+        """The seconds since the start (first call: later calls return the same)."""
         self._timer.cancel()
-        elapsed = time.perf_counter() - self.started
         with self._lock:
-            if self.told:
-                print(f"  {finished} in {elapsed:.1f} s", file=sys.stderr, flush=True)
-            self.told = True  # once
-        return elapsed
+            if self.elapsed_s is None:
+                self.elapsed_s = time.perf_counter() - self.started
+                if self.told:
+                    print(f"  {finished} in {self.elapsed_s:.1f} s", file=sys.stderr, flush=True)
+                self.told = True  # no notice after this
+            return self.elapsed_s
