@@ -44,6 +44,7 @@ import json
 import logging
 import math
 import os
+import re
 import struct
 import time
 from collections import OrderedDict
@@ -78,7 +79,11 @@ class BusConfig:
     mode: str = "peer"  # "peer", or "client" of a router
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
-    lease_ms: int = 1000  # how soon a frozen peer is declared gone
+    # How soon a frozen peer's token is declared gone. A killed peer's goes at once (its TCP
+    # link closes) and a frozen leader is noticed by the age of its positions
+    # (`--leader-timeout`), so the lease only has to outlast a busy machine: at 1 s, a
+    # leader's token flapped 3-4 times a minute at load average 30 (scripts/load.py).
+    lease_ms: int = 10_000
     faults: LinkFaults | None = None  # injected on the leader's samples as they arrive
     spin_s: float = 0.0  # lockstep waits for a sample poll this long before sleeping
 
@@ -109,9 +114,12 @@ def open_session(cfg: BusConfig) -> zenoh.Session:
     try:
         return zenoh.open(_config(cfg))
     except zenoh.ZError as exc:
-        raise ConfigError(
-            f"cannot open the Zenoh session ({cfg.listen or cfg.connect}): {exc}"
-        ) from None
+        endpoints = ", ".join(cfg.listen or cfg.connect)
+        if "Address already in use" in str(exc):
+            reason = "address already in use (another stack on these ports? --zenoh-port-base)"
+        else:  # Zenoh's text, without the Rust source locations it carries
+            reason = re.sub(r"\s+at /\S+:\d+\.?", "", str(exc)).replace("\n", " ")
+        raise ConfigError(f"cannot open the Zenoh session on {endpoints}: {reason}") from None
 
 
 class FleetBus:
@@ -143,6 +151,8 @@ class FleetBus:
         self._positions: zenoh.Subscriber | None = None
         self._alive = None
         self.silences = 0
+        self.leader_losses = 0  # the leader's token gone (killed, or frozen beyond the lease)
+        self.longest_gap_s = 0.0  # the longest wall time between two of its positions
         self._alive_since_s = time.monotonic()
         self._wanting_since_s: float | None = None  # since when a position is wanted, unheard
         self._silence_told = False
@@ -161,6 +171,7 @@ class FleetBus:
                 if alive != self._leader_alive:
                     log.info("leader %s %s", self.leader_id, "alive" if alive else "gone")
                     self._alive_since_s = time.monotonic()
+                    self.leader_losses += not alive
                 self._leader_alive = alive
                 if not alive:
                     self._samples.clear()
@@ -203,6 +214,10 @@ class FleetBus:
             return
         self.leader_heard = True
         s = LeaderSample(t, north, east, time.monotonic())
+        previous = self._latest
+        if t != HELLO_TIME_USEC and previous is not None and previous.time_usec != HELLO_TIME_USEC:
+            gap = s.received_monotonic_s - previous.received_monotonic_s
+            self.longest_gap_s = max(self.longest_gap_s, gap)
         self._latest = s  # a hello too: the leader's position before the first step
         if t != HELLO_TIME_USEC:
             self._samples[t] = s

@@ -118,6 +118,12 @@ def test_launcher_lockstep_matches_inprocess_runner(tmp_path, record_property):
         )
 
 
+# A cold start compiles the kernels in every process at once: about 20 s idle, 6.5 min
+# measured at load average 20-40 (scripts/load.py beside other work). A bound only.
+COLD_START_TIMEOUT_S = 1200.0
+
+
+@pytest.mark.timeout(COLD_START_TIMEOUT_S + 300)
 def test_cold_start_lockstep_matches_inprocess_runner(tmp_path):
     """A fresh install (CI's first run) has no compiled-kernel cache: each autopilot's
     first control step then compiles for seconds. In lockstep that must not change the
@@ -127,7 +133,7 @@ def test_cold_start_lockstep_matches_inprocess_runner(tmp_path):
     out = tmp_path / "run"
     env = {**ENV, "NUMBA_CACHE_DIR": str(tmp_path / "empty-jit-cache")}
     cmd = sitl_command(out, duration, ports)
-    with bounded_run(cmd, LAUNCHER_TIMEOUT_S, env=env) as result:
+    with bounded_run(cmd, COLD_START_TIMEOUT_S, env=env) as result:
         assert_clean_exit(result, out)
     t, ids, states, _ = read_trajectories_csv(out / "trajectories.csv")
     ref = inprocess.run(SCENARIO, gains_by_name("default"), duration, 0.01)
@@ -176,7 +182,7 @@ def test_leader_killed_then_restarted(sitl_stack: SitlStack, record_property):
     sim, autopilots = sitl_stack.start_fleet(SCENARIO, ports, 300.0, 0.5)
     chunk = (round(300.0 / 0.01) + 1) // 100  # steps between PROGRESS lines
     sim.wait_progress(2 * chunk, 90.0)  # ~6 s simulated in formation
-    wait_in_lockstep(sim.log, FOLLOWERS, 30.0)  # after a slow first step, say
+    wait_in_lockstep(sim.log, FOLLOWERS, 120.0)  # after a slow first step, say
 
     for fid in FOLLOWERS:
         changes = _mode_changes(autopilots[fid].log_text())
@@ -204,7 +210,7 @@ def test_leader_killed_then_restarted(sitl_stack: SitlStack, record_property):
     print(f"\nfailsafe delay after SIGKILL of the leader (s): {delays}")
     record_property("failsafe_delay_s", max(delays.values()))
 
-    sim.wait_progress(at_kill + 2 * chunk, 30.0)  # the simulator did not stall
+    sim.wait_progress(at_kill + 2 * chunk, 120.0)  # the simulator did not stall
     wait_for_log(sim.log, rf"vessel {LEADER}: no actuator frame", 10.0, start=sim_offset)
     for fid in FOLLOWERS:
         assert autopilots[fid].alive(), f"follower {fid} died"
@@ -252,7 +258,7 @@ def test_frozen_follower_rejoins_the_lockstep(sitl_stack: SitlStack, record_prop
     try:
         wait_for_log(sim.log, rf"vessel {vid}: no actuator frame", 10.0, start=offset)
         at_freeze = sim.progress()
-        sim.wait_progress(at_freeze + chunk, 30.0)  # the others go on without it
+        sim.wait_progress(at_freeze + chunk, 120.0)  # the others go on without it
         offset = len(sim.log_text())
     finally:
         os.kill(frozen.pid, signal.SIGCONT)
@@ -303,4 +309,29 @@ def test_sim_port_already_in_use(tmp_path, program):
     assert "Traceback" not in result.stderr
     for log in out.glob("*.log"):
         assert "Traceback" not in read_text(log), log.name
+    assert not left, f"processes left behind: {left}"
+    assert not list(out.glob("*.rrd")), "a run that never started left a recording"
+    assert "recording:" not in result.stdout
+
+
+def test_zenoh_port_already_in_use(tmp_path):
+    """Another process on a vessel's Zenoh port: one line naming it (no Rust source paths),
+    exit code 2, no recording."""
+    ports = port_plan(N)
+    out = tmp_path / "run"
+    blocker = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    try:
+        blocker.bind(("127.0.0.1", ports.zenoh_base))
+        blocker.listen()
+        with bounded_run(sitl_command(out, 5, ports), 300.0) as result:
+            left = wait_no_leftovers([str(ports.sim_base), str(ports.zenoh_base)], result.pgid)
+    finally:
+        blocker.close()
+    assert result.returncode == 2, result.stderr
+    # (the launcher may first have said what it waits for: the autopilots start slowly)
+    lines = [line for line in result.stderr.strip().splitlines() if "error" in line]
+    assert len(lines) == 1 and result.stderr.strip().endswith(lines[0]), result.stderr
+    assert "address already in use" in lines[0] and str(ports.zenoh_base) in lines[0]
+    assert ".rs:" not in lines[0] and "Traceback" not in result.stderr
+    assert not list(out.glob("*.rrd")) and "recording:" not in result.stdout
     assert not left, f"processes left behind: {left}"

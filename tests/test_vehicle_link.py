@@ -110,14 +110,15 @@ class GroundStation:
         return self.wait_ack(vessel_id, command)
 
     def wait_ack(self, vessel_id: int, command: int) -> int | None:
-        """The MAV_RESULT of the next COMMAND_ACK of `command`, or None within 2 s."""
+        """The MAV_RESULT of the next COMMAND_ACK of `command`, or None within 10 s (a bound
+        for a loaded machine: an answer usually comes within milliseconds)."""
         ack = self.wait_for(
             lambda m: (
                 m.get_type() == "COMMAND_ACK"
                 and m.get_srcSystem() == vessel_id
                 and m.command == command
             ),
-            2.0,
+            10.0,
         )
         return None if ack is None else ack.result
 
@@ -201,7 +202,7 @@ def start_pair(
     stack.scenario = str(scenario)
     ports = port_plan(2)
     sim = stack.start_sim(ports.sim_base, duration_s=600.0, extra=["--realtime", "--speed", "4"])
-    sim.wait_line("READY", 30.0)
+    sim.wait_line("READY", 120.0)
     gcs = GroundStation(ports.gcs, {LEADER: ports.gcs_base, FOLLOWER: ports.gcs_base + 1})
     for vid in (LEADER, FOLLOWER):
         args = stack.autopilot_args(vid, ports.sim_base, ports.zenoh_base)
@@ -237,10 +238,9 @@ def test_vessels_look_like_mavlink_vehicles_and_boot_disarmed(fleet: GroundStati
         fleet.wait_type(vid, "ATTITUDE")
         pos = fleet.wait_type(vid, "GLOBAL_POSITION_INT")
         assert abs(pos.lat / 1e7 - 63.44) < 1e-3 and abs(pos.lon / 1e7 - 10.40) < 1e-3
-    time.sleep(2.0)
-    local = fleet.wait_type(LEADER, "LOCAL_POSITION_NED")
+    # the simulated time goes on (an event, not a wall-clock wait: a loaded machine is slower)
+    local = fleet.wait_type(LEADER, "LOCAL_POSITION_NED", lambda m: m.time_boot_ms > 1000, 60.0)
     assert abs(local.x - 4.0) < 0.05 and abs(local.y) < 0.05, "a disarmed vessel moved"
-    assert local.time_boot_ms > 1000  # the simulated time goes on
 
 
 def test_arm_and_modes_answered_and_followed(fleet: GroundStation):
@@ -377,8 +377,13 @@ def test_mavproxy_detects_arms_commands_and_sets_parameters(tmp_path: Path, sitl
             "PARAM_VALUE",
             lambda m: m.param_id == "FORM_RANGE_M" and m.param_value == 4.0,
         )
-        at = mavproxy.send("param show FORM_RANGE_M")
-        assert mavproxy.wait("FORM_RANGE_M", after=at).split()[-1] == "4.0"
+        # MAVProxy shows the value it holds: on a loaded machine it may not have taken the
+        # PARAM_VALUE that the test's socket already saw (seen: "2.0"), so ask until it has
+        shown, deadline = "", time.monotonic() + 60.0
+        while shown != "4.0" and time.monotonic() < deadline:
+            at = mavproxy.send("param show FORM_RANGE_M")
+            shown = mavproxy.wait("FORM_RANGE_M", after=at).split()[-1]
+        assert shown == "4.0", f"MAVProxy shows FORM_RANGE_M {shown}"
         deadline = time.monotonic() + 60.0
         while time.monotonic() < deadline and abs(_range_m(gcs) - 4.0) > 0.5:
             pass

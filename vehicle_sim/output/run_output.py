@@ -136,3 +136,24 @@ def summary_lines(followers: list[FollowerMetrics]) -> list[str]:
         else f"  all {len(followers)} followers converged"
     )
     return lines
+
+
+# What asv-run and asv-sitl write into a run directory (figures, recording parts, logs):
+# removed when a new run starts there, so that no file of an earlier run is taken for its.
+RUN_OUTPUTS = (
+    "metrics.json",
+    "trajectories.csv",
+    "fig*.png",
+    "*.rrd",
+    "*.log",
+    "sim_status.json",
+    "gcs.tlog",
+)
+
+
+def clear_stale_outputs(out: Path) -> list[str]:
+    """Delete the files of an earlier run in `out` (RUN_OUTPUTS only); their names."""
+    stale = sorted({p for pattern in RUN_OUTPUTS for p in out.glob(pattern) if p.is_file()})
+    for p in stale:
+        p.unlink()
+    return [p.name for p in stale]

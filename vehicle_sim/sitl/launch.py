@@ -32,6 +32,7 @@ from autopilot.gains import add_gains_option
 from autopilot.geo import GeoOrigin
 from autopilot.mission import read_mission_file
 from vehicle_sim.base.cli_common import (
+    SlowNotice,
     add_spin_option,
     output_dir,
     port_number,
@@ -42,6 +43,7 @@ from vehicle_sim.base.cli_common import (
 from vehicle_sim.base.errors import ConfigError
 from vehicle_sim.output.rerun_cli import RRD_NAME, merge_recordings
 from vehicle_sim.output.run_output import (
+    clear_stale_outputs,
     fleet_metrics,
     read_trajectories_csv,
     summary_lines,
@@ -56,7 +58,10 @@ from vehicle_sim.wire.faults import LinkFaults, ProcessAction, ProcessFault
 from vehicle_sim.wire.signing import generate_key_file, read_key_file, require_signing
 from vehicle_sim.wire.sitl_protocol import GCS_ADDRESS, GCS_PORT_BASE, SIM_PORT_BASE
 
-READY_TIMEOUT_S = 30.0
+# A child's start-up (imports, a first run's numba compile) takes seconds idle and over a
+# minute on a loaded machine (a ground station measured > 30 s at load average 30): these
+# bound a broken child only.
+READY_TIMEOUT_S = 300.0
 STACK_GCS_PORT = 14549  # the stack's own (headless) ground station: 14550 is the user's
 INSTANCE_STEP = 100  # --instance N shifts every port by N·INSTANCE_STEP
 RRD_PARTS = ("sim.rrd", "gcs.rrd")  # the simulator's and the ground station's, merged
@@ -151,7 +156,9 @@ def parser() -> argparse.ArgumentParser:
         action="store_true",
         help="allow unsigned ground-station links beyond loopback (--hosts): warns",
     )
-    p.add_argument("--autopilot-timeout", type=positive_float, default=1.0)
+    p.add_argument(
+        "--autopilot-timeout", type=positive_float, default=None, help="see asv-sim (1 / 3 s)"
+    )
     add_spin_option(p)
     keys = p.add_mutually_exclusive_group()
     keys.add_argument(
@@ -214,6 +221,7 @@ class Stack:
         self.lines: dict[str, list[str]] = {}  # stdout lines of the piped children
         self.events: dict[str, threading.Event] = {}
         self.killed: set[str] = set()  # children killed on purpose (fault injection)
+        self.started = False  # the simulator has reported steps: a run to record
         self._logs: list[IO[str]] = []
 
     def start(
@@ -381,8 +389,7 @@ def sim_argv(args: argparse.Namespace, out: Path, placement: Placement) -> list[
         str(args.duration),
         "--port-base",
         str(args.sim_port_base),
-        "--autopilot-timeout",
-        str(args.autopilot_timeout),
+        *(["--autopilot-timeout", str(args.autopilot_timeout)] if args.autopilot_timeout else []),
         "--out",
         str(out),
         *([] if args.user_arms else ["--wait-armed"]),
@@ -591,13 +598,18 @@ def _main(argv: list[str] | None) -> int:
         _print_commands(args, scenario, out, placement, plan)
         return 0
     output_dir(out)
+    clear_stale_outputs(out)
     _prepare_signing(args)
     stack = Stack(out)
     try:
         return _run(args, scenario, out, stack, process_faults, placement)
     finally:
         stack.stop()
-        _merge_recordings(out)
+        if stack.started:
+            _merge_recordings(out)
+        else:  # a run that never started leaves no recording
+            for name in RRD_PARTS:
+                (out / name).unlink(missing_ok=True)
 
 
 def _placement(args: argparse.Namespace, scenario: Scenario) -> tuple[Placement, HostPlan | None]:
@@ -678,7 +690,7 @@ def _merge_recordings(out: Path) -> None:
     child: whatever exists); a failed merge keeps the parts and says so."""
     result = merge_recordings([out / name for name in RRD_PARTS], out / RRD_NAME)
     if result.ok:
-        print(f"  recording: {result.text}")
+        print(f"  recording: {result.text}; open it: rerun {out / RRD_NAME}")
     else:
         print(f"asv-sitl: warning: {result.text}", file=sys.stderr)
 
@@ -703,35 +715,51 @@ def _run(
         file=sys.stderr,
     )
     shown = 0
-    while sim.poll() is None:
-        if failure := stack.failed():
-            bar.close()
-            raise ConfigError(f"{failure[0]} failed: {failure[1]}")
-        if args.gcs and gcs.poll() is not None:
-            raise KeyboardInterrupt  # the user quit the ground station: the run ends as on Ctrl-C
-        stack.events["sim"].wait(0.2)
-        stack.events["sim"].clear()
-        progress = [line for line in stack.lines["sim"][-5:] if line.startswith("PROGRESS")]
-        if progress:
-            k = int(progress[-1].split()[1])
-            bar.update(k - shown)
-            shown = k
-        schedule.tick(shown * args.dt)
+    starting = SlowNotice(
+        f"starting {len(scenario.vessels)} autopilots and arming them (a first run compiles "
+        "their numba kernels: about 20 s idle, minutes on a busy machine; later runs start "
+        "in seconds)",
+        after_s=5.0,
+    )
+    interrupted = False
+    try:
+        while sim.poll() is None:
+            if failure := stack.failed():
+                bar.close()
+                raise ConfigError(f"{failure[0]} failed: {failure[1]}")
+            if args.gcs and gcs.poll() is not None:
+                raise KeyboardInterrupt  # the user quit the ground station: as on Ctrl-C
+            stack.events["sim"].wait(0.2)
+            stack.events["sim"].clear()
+            progress = [line for line in stack.lines["sim"][-5:] if line.startswith("PROGRESS")]
+            if progress:
+                k = int(progress[-1].split()[1])
+                stack.started = True
+                starting.done("started")
+                bar.update(k - shown)
+                shown = k
+            schedule.tick(shown * args.dt)
+    except KeyboardInterrupt:
+        interrupted = True  # the metrics of the run so far are still written, marked so
     bar.close()
-    if sim.returncode != 0:
+    if not interrupted and sim.returncode != 0:
         raise ConfigError(f"simulator failed: {stack.failed() or sim.returncode}")
     stack.stop()
+    if interrupted and not stack.started:
+        raise KeyboardInterrupt
     t, ids, states, tau = read_trajectories_csv(out / "trajectories.csv")
-    status = json.loads((out / "sim_status.json").read_text(encoding="utf-8"))
+    status_path = out / "sim_status.json"
+    status = json.loads(status_path.read_text(encoding="utf-8")) if status_path.exists() else {}
     metrics = fleet_metrics(scenario, t, ids, states, tau)
     header = {
         "scenario": scenario.name,
         "gains": args.gains,
         "duration_s": args.duration,
         "dt_s": args.dt,
-        "wall_s": status["wall_s"],
-        "real_time_factor": status["real_time_factor"],
+        "wall_s": status.get("wall_s"),
+        "real_time_factor": status.get("real_time_factor"),
         "lockstep": not args.realtime,
+        "interrupted": interrupted,
         "faults": {
             "link": args.link_faults,
             "zenoh": args.zenoh_faults,
@@ -741,6 +769,9 @@ def _run(
         },
     }
     write_metrics_json(out / "metrics.json", header, metrics)
+    if interrupted:
+        print(f"{scenario.name} (SITL): interrupted at {t[-1]:.1f} s simulated -> {out}")
+        raise KeyboardInterrupt
     print(
         f"{scenario.name} (SITL, {'real time' if args.realtime else 'lockstep'}): "
         f"{t[-1]:.0f} s simulated at {status['real_time_factor']:.1f}x real time -> {out}"
