@@ -34,7 +34,7 @@ import math
 from dataclasses import dataclass
 
 from autopilot.geo import GeoOrigin
-from autopilot.mission import MISSION_MESSAGES, check_position, speed_setting
+from autopilot.mission import GLOBAL_FRAMES, MISSION_MESSAGES, check_position, speed_setting
 from autopilot.params import ParamTable, VesselSettings
 from vehicle_sim.base.arrays import FloatArray
 from vehicle_sim.wire.modes import Mode
@@ -217,14 +217,6 @@ Request = (
 # Messages a ground station sends that need no answer (its heartbeat is the GCS
 # link's liveness).
 _QUIET = {"HEARTBEAT"}
-_GLOBAL_FRAMES = {
-    mavlink.MAV_FRAME_GLOBAL,
-    mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
-    mavlink.MAV_FRAME_GLOBAL_INT,
-    mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
-    mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT,
-    mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
-}
 _LOCAL_FRAMES = {
     mavlink.MAV_FRAME_LOCAL_NED: "",
     mavlink.MAV_FRAME_LOCAL_OFFSET_NED: "ned",
@@ -266,7 +258,7 @@ def decode_request(
     if kind in MISSION_MESSAGES:
         return MissionRequest(msg)
     if kind == "SET_POSITION_TARGET_GLOBAL_INT":
-        if msg.coordinate_frame not in _GLOBAL_FRAMES or msg.type_mask & _XY_IGNORED:
+        if msg.coordinate_frame not in GLOBAL_FRAMES or msg.type_mask & _XY_IGNORED:
             return Refusal(0, 0, "position target without a global position", "none")
         return _goto_latlon(msg.lat_int / 1e7, msg.lon_int / 1e7, origin, None)
     if kind == "SET_POSITION_TARGET_LOCAL_NED":
@@ -310,7 +302,7 @@ def _goto_local(north: float, east: float, offset: str) -> GotoRequest | Refusal
 def _decode_guided_item(msg: mavlink.MAVLink_message, origin: GeoOrigin) -> Request:
     """A MISSION_ITEM(_INT) with current = 2: ArduPilot's GUIDED target (MAVProxy's
     `guided LAT LON ALT`), acknowledged with MISSION_ACK."""
-    if msg.frame not in _GLOBAL_FRAMES:
+    if msg.frame not in GLOBAL_FRAMES:
         return Refusal(0, mavlink.MAV_MISSION_UNSUPPORTED_FRAME, "guided item frame", "mission")
     scale = 1e7 if msg.get_type() == "MISSION_ITEM_INT" else 1.0
     return _goto_latlon(msg.x / scale, msg.y / scale, origin, None, mission_ack=True)
@@ -344,7 +336,7 @@ def _decode_command(msg: mavlink.MAVLink_message, origin: GeoOrigin) -> Request:
             return Refusal(cmd, mavlink.MAV_RESULT_DENIED, str(exc))
     if cmd == mavlink.MAV_CMD_DO_REPOSITION:
         if is_int:
-            if msg.frame not in _GLOBAL_FRAMES:
+            if msg.frame not in GLOBAL_FRAMES:
                 return Refusal(cmd, mavlink.MAV_RESULT_DENIED, f"reposition frame {msg.frame}")
             return _goto_latlon(msg.x / 1e7, msg.y / 1e7, origin, cmd)
         return _goto_latlon(msg.param5, msg.param6, origin, cmd)
