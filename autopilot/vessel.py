@@ -308,6 +308,14 @@ class VesselAutopilot:
         if first:
             log.warning("vessel %d: refused %s (logged once)", self.spec.id, reason)
 
+    def _ack(self, command: int, accepted: bool, refusal: str, addr: tuple[str, int]) -> None:
+        """COMMAND_ACK ACCEPTED, or DENIED with `refusal` counted."""
+        assert self.ground is not None and self.interface is not None
+        if not accepted:
+            self._refuse(refusal)
+        result = mavlink.MAV_RESULT_ACCEPTED if accepted else mavlink.MAV_RESULT_DENIED
+        self.ground.send_to(self.interface.command_ack(command, result), addr)
+
     def _mode_allowed(self, mode: int) -> bool:
         if self.spec.is_follower:
             return mode in (Mode.HOLD, Mode.FORMATION)
@@ -335,20 +343,15 @@ class VesselAutopilot:
             self._task_request(request, msg, addr)
         elif isinstance(request, MessageRequest):
             known = request.message_id in STREAMS or request.message_id in ONE_SHOT
-            result = mavlink.MAV_RESULT_ACCEPTED if known else mavlink.MAV_RESULT_DENIED
-            if not known:
-                self._refuse(f"request of message {request.message_id}")
-            self.ground.send_to(reply.command_ack(request.command, result), addr)
+            refusal = f"request of message {request.message_id}"
+            self._ack(request.command, known, refusal, addr)
             if known:  # packed after the ACK: signed timestamps go up in the order sent
                 for data in self._message(request.message_id):
                     self.ground.send_to(data, addr)
         elif isinstance(request, IntervalRequest):
-            if self.streams.set_interval(request.message_id, request.interval_us):
-                result = mavlink.MAV_RESULT_ACCEPTED
-            else:
-                self._refuse(f"interval of message {request.message_id} (not a stream)")
-                result = mavlink.MAV_RESULT_DENIED
-            self.ground.send_to(reply.command_ack(request.command, result), addr)
+            accepted = self.streams.set_interval(request.message_id, request.interval_us)
+            refusal = f"interval of message {request.message_id} (not a stream)"
+            self._ack(request.command, accepted, refusal, addr)
         elif isinstance(request, DataStreamRequest):
             self.streams.set_group_rate(request.stream_id, request.rate_hz, request.start)
         elif isinstance(request, TimeRequest):
@@ -359,13 +362,11 @@ class VesselAutopilot:
                 reply.command_ack(request.command, mavlink.MAV_RESULT_ACCEPTED), addr
             )
         elif isinstance(request, ModeRequest):
-            if self._mode_allowed(request.mode):
+            allowed = self._mode_allowed(request.mode)
+            if allowed:
                 self._set_mode(Mode(request.mode), "commanded by the ground station")
-                result = mavlink.MAV_RESULT_ACCEPTED
-            else:
-                self._refuse(f"mode {request.mode} for vessel {self.spec.id}")
-                result = mavlink.MAV_RESULT_DENIED
-            self.ground.send_to(reply.command_ack(request.command, result), addr)
+            refusal = f"mode {request.mode} for vessel {self.spec.id}"
+            self._ack(request.command, allowed, refusal, addr)
         elif isinstance(request, ParamListRequest):
             self._param_queue.extend((i, addr) for i in range(len(self.params)))
         elif isinstance(request, ParamReadRequest):

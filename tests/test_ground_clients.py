@@ -15,7 +15,7 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
-from sitl_helpers import HOST, MavProxy, SitlStack, port_plan, sitl_command
+from sitl_helpers import HOST, MavProxy, Ports, SitlStack, port_plan, sitl_command
 
 from autopilot.geo import GeoOrigin
 from vehicle_sim.wire.modes import Mode
@@ -94,10 +94,7 @@ class UserGcs:
 @pytest.fixture
 def stack(tmp_path: Path) -> Iterator[tuple[SitlStack, UserGcs]]:
     ports = port_plan(5)
-    cmd = sitl_command(
-        tmp_path / "run", 3000.0, ports, "--realtime", "--speed", "3", "--user-arms",
-        "--user-gcs", f"{HOST}:{ports.spare}",
-    )  # fmt: skip
+    cmd = _user_armed_stack(tmp_path, ports)
     sitl = SitlStack(tmp_path / "logs")
     gcs = UserGcs(ports.spare)
     try:
@@ -106,6 +103,14 @@ def stack(tmp_path: Path) -> Iterator[tuple[SitlStack, UserGcs]]:
     finally:
         gcs.close()
         sitl.stop()
+
+
+def _user_armed_stack(tmp_path: Path, ports: Ports) -> list[str]:
+    """asv-sitl in real time at 3x, armed by the user's ground station at ports.spare."""
+    return sitl_command(
+        tmp_path / "run", 3000.0, ports, "--realtime", "--speed", "3", "--user-arms",
+        "--user-gcs", f"{HOST}:{ports.spare}",
+    )  # fmt: skip
 
 
 @pytest.mark.e2e
@@ -223,10 +228,7 @@ def test_mavsdk_health_modes_mission_hold_and_rtl(tmp_path: Path, record_propert
     from mavsdk.plugins.telemetry import FlightMode, Telemetry
 
     ports = port_plan(5)
-    cmd = sitl_command(
-        tmp_path / "run", 3000.0, ports, "--realtime", "--speed", "3", "--user-arms",
-        "--user-gcs", f"{HOST}:{ports.spare}",
-    )  # fmt: skip
+    cmd = _user_armed_stack(tmp_path, ports)
     sitl = SitlStack(tmp_path / "logs")
     sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
     try:
@@ -357,10 +359,7 @@ def _still_near(north: float, east: float, radius_m: float) -> Callable[..., boo
 @pytest.mark.usefixtures("warm_jit_cache")
 def test_mavproxy_flies_a_mission_guided_and_setspeed(tmp_path: Path, record_property):
     ports = port_plan(5)
-    cmd = sitl_command(
-        tmp_path / "run", 3000.0, ports, "--realtime", "--speed", "3", "--user-arms",
-        "--user-gcs", f"{HOST}:{ports.spare}",
-    )  # fmt: skip
+    cmd = _user_armed_stack(tmp_path, ports)
     plan = tmp_path / "five.waypoints"  # what MAVProxy's `wp save` writes: line 0 is home
     lines = ["QGC WPL 110"]
     for seq, (north, east) in enumerate(((4.0, 0.0), *WAYPOINTS_NE)):
