@@ -398,40 +398,116 @@ def in_child(name: str, quick: bool) -> dict[str, float]:
 
 # --- what a user waits for: the first run's compile and the whole asv-run process ---------
 
+ROOT = Path(__file__).resolve().parents[1]
+TIMINGS = ("wall_s", "compile_s")  # the only metrics.json fields that may differ between runs
 
-def _asv_run(out: Path, env: dict[str, str], *extra: str) -> tuple[float, dict]:
-    """Wall time of a whole `asv-run --scenario paper-line` process; its metrics.json."""
+
+def source_tree(rev: str, dest: Path) -> Path:
+    """The project's files at git revision `rev`, extracted into dest (imported through
+    PYTHONPATH, ahead of the installed tree, by `_asv_run`)."""
+    dest.mkdir(parents=True)
+    archive = subprocess.run(
+        ["git", "-C", str(ROOT), "archive", rev], check=True, capture_output=True
+    ).stdout
+    subprocess.run(["tar", "-x", "-C", str(dest)], input=archive, check=True)
+    return dest
+
+
+def _asv_run(src: Path, out: Path, env: dict[str, str], *extra: str) -> tuple[float, dict]:
+    """Wall time of a whole `asv-run --scenario paper-line` process of the tree `src`
+    (started in out's parent, so that the current directory shadows nothing); its
+    metrics.json."""
     cmd = [sys.executable, "-m", "vehicle_sim.runs.run_cli", "--scenario", "paper-line"]
     start = time.perf_counter()
     subprocess.run(
-        [*cmd, "--out", str(out), "--quiet", *extra], check=True, env=env, capture_output=True
+        [*cmd, "--out", str(out), "--quiet", *extra],
+        check=True,
+        env={**env, "PYTHONPATH": str(src)},
+        cwd=out.parent,
+        capture_output=True,
     )
     wall = time.perf_counter() - start
     return wall, json.loads((out / "metrics.json").read_text(encoding="utf-8"))
 
 
-def bench_first_run_and_process(quick: bool) -> dict[str, object]:
-    """Time to the first step from an empty numba cache (the first run on a machine) and
-    from a warm one, both from metrics.json's compile_s; the whole-process wall time of a
-    warm `asv-run --scenario paper-line --out DIR` with figures and recording, and without
-    (median of 3 or 5)."""
-    repeat = 3 if quick else 5
-    with tempfile.TemporaryDirectory() as tmp:
-        env = {**os.environ, "NUMBA_CACHE_DIR": str(Path(tmp) / "numba"), "RERUN_ANALYTICS": "0"}
-        cold_wall, cold = _asv_run(Path(tmp) / "cold", env, "--duration", "1", "--no-figures")
-        _, warm = _asv_run(Path(tmp) / "warm", env, "--duration", "1", "--no-figures")
-        full = [_asv_run(Path(tmp) / f"full{k}", env)[0] for k in range(repeat)]
-        bare = [
-            _asv_run(Path(tmp) / f"bare{k}", env, "--no-figures", "--no-rrd")[0]
-            for k in range(repeat)
-        ]
-    return {
-        "cold_first_step_s": cold["compile_s"],
-        "cold_process_s": cold_wall,
-        "warm_first_step_s": warm["compile_s"],
-        "asv_run_process_s": statistics.median(full),
-        "asv_run_process_bare_s": statistics.median(bare),
-    }
+def _without_timings(doc: dict) -> dict:
+    return {k: v for k, v in doc.items() if k not in TIMINGS}
+
+
+def bench_startup(
+    sources: dict[str, Path], cold_repeat: int, warm_repeat: int
+) -> dict[str, dict[str, object]]:
+    """Per source tree (`sources`, label -> tree), run alternated with the others: the
+    time to the first step from an empty numba cache (a fresh install's first run:
+    `compile_s` of `asv-run --duration 1 --no-figures --no-rrd`, and that process's wall
+    time), median of `cold_repeat`; then from its warm cache, median of `warm_repeat`: the
+    whole `asv-run --scenario paper-line --out DIR` process with figures and recording,
+    without them, and the simulation loop inside it (`wall_s`). Checks that every tree
+    writes the same metrics.json but for the timings, and the same trajectories.csv."""
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        base = {**os.environ, "RERUN_ANALYTICS": "0"}
+        runs: dict[str, dict[str, list[float]]] = {label: {} for label in sources}
+        outputs: dict[str, tuple[dict, bytes]] = {}
+
+        def add(label: str, key: str, value: float) -> None:
+            runs[label].setdefault(key, []).append(value)
+
+        for k in range(cold_repeat):
+            for label, src in sources.items():
+                print(f"  cold {k + 1}/{cold_repeat}: {label}", file=sys.stderr)
+                env = {**base, "NUMBA_CACHE_DIR": str(tmp / f"numba-{label}-{k}")}
+                args = ("--duration", "1", "--no-figures", "--no-rrd")
+                wall, doc = _asv_run(src, tmp / f"cold-{label}-{k}", env, *args)
+                add(label, "cold_first_step_s", float(doc["compile_s"]))
+                add(label, "cold_process_s", wall)
+        for k in range(warm_repeat):
+            for label, src in sources.items():
+                print(f"  warm {k + 1}/{warm_repeat}: {label}", file=sys.stderr)
+                env = {**base, "NUMBA_CACHE_DIR": str(tmp / f"numba-{label}-0")}
+                out = tmp / f"full-{label}-{k}"
+                wall, doc = _asv_run(src, out, env)
+                add(label, "process_s", wall)
+                add(label, "loop_s", float(doc["wall_s"]))
+                add(label, "warm_first_step_s", float(doc["compile_s"]))
+                outputs[label] = (
+                    _without_timings(doc),
+                    (out / "trajectories.csv").read_bytes(),
+                )
+                bare = tmp / f"bare-{label}-{k}"
+                add(
+                    label, "process_bare_s", _asv_run(src, bare, env, "--no-figures", "--no-rrd")[0]
+                )
+    first = next(iter(outputs.values()))
+    results: dict[str, dict[str, object]] = {}
+    for label, values in runs.items():
+        results[label] = {key: statistics.median(v) for key, v in values.items()}
+        results[label]["same_outputs_as_" + next(iter(outputs))] = outputs[label] == first
+    return results
+
+
+def print_startup(results: dict[str, dict[str, object]], load: tuple[float, float]) -> None:
+    rows = [
+        ("time to the first step, empty numba cache (s)", "cold_first_step_s", "{:.1f}"),
+        ("its process, 1 s simulated, no figures (s)", "cold_process_s", "{:.1f}"),
+        ("time to the first step, warm cache (s)", "warm_first_step_s", "{:.2f}"),
+        ("asv-run paper-line, whole process, warm (s) [< 1.5]", "process_s", "{:.2f}"),
+        ("  without figures and recording (s)", "process_bare_s", "{:.2f}"),
+        ("  the simulation loop in it, 100 s (s)", "loop_s", "{:.3f}"),
+    ]
+    labels = list(results)
+    width = max(len(a) for a, _, _ in rows)
+    print(f"{'median':{width}s}  " + "  ".join(f"{label:>12s}" for label in labels))
+    for title, key, fmt in rows:
+        cells = "  ".join(f"{fmt.format(results[label][key]):>12s}" for label in labels)
+        print(f"{title:{width}s}  {cells}")
+    for label in labels[1:]:
+        same = results[label][f"same_outputs_as_{labels[0]}"]
+        print(
+            f"metrics.json (but timings) and trajectories.csv of {label} and {labels[0]}: "
+            f"{'identical' if same else 'DIFFERENT'}"
+        )
+    print(f"load average (1 min) before {load[0]:.2f}, after {load[1]:.2f}")
 
 
 # --- the UDP floor and the SITL stack --------------------------------------------------------
@@ -574,17 +650,36 @@ def main() -> int:
         action="store_true",
         help="only the several-hosts set: namespaces against one host, CPUs (bench_hosts.py)",
     )
+    p.add_argument(
+        "--startup",
+        action="store_true",
+        help="only what a user waits for: the first run's compile (empty numba cache) and "
+        "the whole warm asv-run process beside its loop, for this tree and each --against",
+    )
+    p.add_argument(
+        "--against",
+        action="append",
+        default=[],
+        metavar="REV",
+        help="--startup: also the tree of git revision REV, alternated with this one",
+    )
+    p.add_argument(
+        "--repeat", type=int, default=5, help="--startup: warm runs per tree, median (5)"
+    )
+    p.add_argument(
+        "--cold-repeat", type=int, default=3, help="--startup: cold runs per tree, median (3)"
+    )
     args = p.parse_args()
     if args.child:
         return child_main(args.child, args.quick)
+    if args.startup:
+        return startup_main(args)
     if args.hosts:
         import bench_hosts
 
         sys.argv = [sys.argv[0], *(["--quick"] if args.quick else [])]
         return bench_hosts.main()
-    with open("/proc/loadavg", encoding="utf-8") as fh:
-        load_before = float(fh.read().split()[0])
-    results: dict[str, object] = {"quick": args.quick, "load_average_1min_before": load_before}
+    results: dict[str, object] = {"quick": args.quick, "load_average_1min_before": _load_average()}
     rss: dict[str, float] = {}
     for name in ("paper_line", "baseline", "batch_1000"):
         print(f"{name} ...", file=sys.stderr)
@@ -604,7 +699,17 @@ def main() -> int:
     results["us_per_vessel_step_unrecorded"] = unrecorded
     results["in_process_wall"] = fleet_wall
     print("first run (empty numba cache) and whole asv-run processes ...", file=sys.stderr)
-    results.update(bench_first_run_and_process(args.quick))
+    startup = bench_startup({"this": ROOT}, 1, 3 if args.quick else 5)["this"]
+    results.update(
+        {
+            "cold_first_step_s": startup["cold_first_step_s"],
+            "cold_process_s": startup["cold_process_s"],
+            "warm_first_step_s": startup["warm_first_step_s"],
+            "asv_run_process_s": startup["process_s"],
+            "asv_run_process_bare_s": startup["process_bare_s"],
+            "asv_run_loop_s": startup["loop_s"],
+        }
+    )
     trips = 500 if args.quick else 2000
     results["udp_floor_us_p50"] = bench_udp_floor(trips, spin=False)
     results["udp_floor_spin_us_p50"] = bench_udp_floor(trips, spin=True)
@@ -636,6 +741,28 @@ def main() -> int:
     return 0
 
 
+def _load_average() -> float:
+    with open("/proc/loadavg", encoding="utf-8") as fh:
+        return float(fh.read().split()[0])
+
+
+def startup_main(args: argparse.Namespace) -> int:
+    """--startup: this tree and the trees of --against, alternated; a table and args.out."""
+    with tempfile.TemporaryDirectory() as tmp:
+        sources = {"this": ROOT}
+        for rev in args.against:
+            sources[rev] = source_tree(rev, Path(tmp) / rev.replace("/", "_"))
+        before = _load_average()
+        results = bench_startup(sources, args.cold_repeat, args.repeat)
+        load = (before, _load_average())
+    args.out.write_text(
+        json.dumps({"load_average_1min": load, **results}, indent=2) + "\n", encoding="utf-8"
+    )
+    print_startup(results, load)
+    print(f"written {args.out}")
+    return 0
+
+
 def print_table(r: dict) -> None:
     rows = [
         ("paper-line in-process, 100 s (wall s)", f"{r['paper_line_wall_s']:.3f}", "< 1"),
@@ -658,7 +785,7 @@ def print_table(r: dict) -> None:
         (
             "asv-run paper-line, whole process, warm (s)",
             f"{r['asv_run_process_s']:.2f} with figures and recording,"
-            f" {r['asv_run_process_bare_s']:.2f} without",
+            f" {r['asv_run_process_bare_s']:.2f} without (its loop {r['asv_run_loop_s']:.3f})",
             "< 1.5 (issue 15)",
         )
     )

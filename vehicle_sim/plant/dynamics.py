@@ -104,9 +104,15 @@ def _unforced_history(
     state, tau, d = np.zeros((n, STATE_DIM)), np.zeros((n, 2)), np.empty((n, STATE_DIM))
     eye = np.eye(3)
     for i in range(k):
-        state[:, 3:] = nu[i]
+        # element by element: a slice assignment would compile numba's shape-mismatch
+        # message (seconds of a cold compile)
+        for j in range(n):
+            for c in range(3):
+                state[j, 3 + c] = nu[i, j, c]
         _derivative(p, eye, t_s[i], state, tau, unmodelled, disturbance, w_scale, w_phase_s, d)
-        out[i] = d[:, 3:]
+        for j in range(n):
+            for c in range(3):
+                out[i, j, c] = d[j, 3 + c]
     return out
 
 

@@ -122,6 +122,12 @@ class Records:
         )
 
 
+# The compiled loop copies arrays element by element: a slice assignment (`a[k] = b`)
+# would compile numba's formatting of its shape-mismatch error message, about a third
+# of a cold compile of `_advance`. It passes `_gather` its columns as np.int64: as
+# constants (Literal[int]) numba would compile `_gather` once per pair of them.
+
+
 @njit(cache=True)
 def _gather(x: FloatArray, rows: IntArray, first: int, last: int) -> FloatArray:
     """Columns first..last − 1 of rows `rows` of x."""
@@ -130,6 +136,22 @@ def _gather(x: FloatArray, rows: IntArray, first: int, last: int) -> FloatArray:
         for c in range(first, last):
             out[j, c - first] = x[rows[j], c]
     return out
+
+
+@njit(cache=True)
+def _store(rec: FloatArray, r: int, values: FloatArray) -> None:
+    """rec[r] = values, for rec (K, M, C) and values (M, C)."""
+    for m in range(values.shape[0]):
+        for c in range(values.shape[1]):
+            rec[r, m, c] = values[m, c]
+
+
+@njit(cache=True)
+def _scatter(u: FloatArray, rows: IntArray, values: FloatArray) -> None:
+    """u[rows[i]] = values[i] for every i (the inverse of `_gather`, all columns)."""
+    for i in range(rows.shape[0]):
+        for c in range(values.shape[1]):
+            u[rows[i], c] = values[i, c]
 
 
 @njit(cache=True)
@@ -158,12 +180,13 @@ def _advance(
     states, tau, s_rec, s_d_rec, nn_rec, dh_rec, nu_d_dot_rec = rec
     with_followers = s_rec.shape[0] > 0
     no_noise = np.zeros((0, 2))
+    north, yaw, surge, end = np.int64(0), np.int64(2), np.int64(3), np.int64(STATE_DIM)
     for j in range(steps):
         k, r = k0 + j, at + j
         # FleetControl.step: own state at step k, the leader's position at k − 1
         s = measure(
-            _gather(x, follower_rows, 0, 2),
-            _gather(previous, leader_of, 0, 2),
+            _gather(x, follower_rows, north, yaw),
+            _gather(previous, leader_of, north, yaw),
             noise[j] if noise.shape[0] > 0 else no_noise,
         )
         (
@@ -171,25 +194,24 @@ def _advance(
             tau_f, _, _, _, nn_output, nu_d_dot, delta_hat,
         ) = formation_kernel(
             gains, params, model_based, observer, *formation_state,
-            _gather(x, follower_rows, 2, 3)[:, 0], _gather(x, follower_rows, 3, 6), s, s_c, dt_s,
+            _gather(x, follower_rows, yaw, surge)[:, 0], _gather(x, follower_rows, surge, end),
+            s, s_c, dt_s,
         )  # fmt: skip
-        own = _gather(x, leader_rows, 0, 6)
+        own = _gather(x, leader_rows, north, end)
         a, surge_integral, heading_integral, tau_l, _, _ = leader_kernel(
             leader_kernel_args, *leader_state, own[:, :2], own[:, 2], own[:, 3:], dt_s
         )
         u = np.zeros((x.shape[0], 2))
-        for i in range(follower_rows.shape[0]):
-            u[follower_rows[i]] = tau_f[i]
-        for i in range(leader_rows.shape[0]):
-            u[leader_rows[i]] = tau_l[i]
-        states[r] = x
-        tau[r] = u
+        _scatter(u, follower_rows, tau_f)
+        _scatter(u, leader_rows, tau_l)
+        _store(states, r, x)
+        _store(tau, r, u)
         if with_followers:
-            s_rec[r] = s
-            s_d_rec[r] = formation_state[0]
-            nn_rec[r] = nn_output
-            dh_rec[r] = delta_hat
-            nu_d_dot_rec[r] = nu_d_dot
+            _store(s_rec, r, s)
+            _store(s_d_rec, r, formation_state[0])
+            _store(nn_rec, r, nn_output)
+            _store(dh_rec, r, delta_hat)
+            _store(nu_d_dot_rec, r, nu_d_dot)
         formation_state = (s_d, varrho_hat, psi_d, u_d, r_d, w_hat, v_hat, s_hat, delta_l_hat)
         leader_state = (a, surge_integral, heading_integral)
         previous = x
