@@ -76,17 +76,27 @@ def rk4_kernel(
     w_phase_s: FloatArray,
 ) -> FloatArray:
     """One classical fourth-order Runge-Kutta step of length dt_s."""
+    # element by element: numba compiles each distinct array expression on its own
     k1 = np.empty_like(state)
     k2 = np.empty_like(state)
     k3 = np.empty_like(state)
     k4 = np.empty_like(state)
+    x = np.empty_like(state)
+    n, m = state.shape[0], state.shape[1]
     half = 0.5 * dt_s
     pert = (unmodelled, disturbance, w_scale, w_phase_s)
     _derivative(p, inertia_inv, t_s, state, tau, *pert, k1)
-    _derivative(p, inertia_inv, t_s + half, state + half * k1, tau, *pert, k2)
-    _derivative(p, inertia_inv, t_s + half, state + half * k2, tau, *pert, k3)
-    _derivative(p, inertia_inv, t_s + dt_s, state + dt_s * k3, tau, *pert, k4)
-    return state + (dt_s / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    for stage_k, stage_dt, k_out in ((k1, half, k2), (k2, half, k3), (k3, dt_s, k4)):
+        for i in range(n):
+            for j in range(m):
+                x[i, j] = state[i, j] + stage_dt * stage_k[i, j]
+        _derivative(p, inertia_inv, t_s + stage_dt, x, tau, *pert, k_out)
+    for i in range(n):
+        for j in range(m):
+            x[i, j] = state[i, j] + (dt_s / 6.0) * (
+                k1[i, j] + 2.0 * k2[i, j] + 2.0 * k3[i, j] + k4[i, j]
+            )
+    return x
 
 
 @njit(cache=True)
@@ -102,7 +112,9 @@ def _unforced_history(
     k, n = nu.shape[0], nu.shape[1]
     out = np.empty((k, n, 3))
     state, tau, d = np.zeros((n, STATE_DIM)), np.zeros((n, 2)), np.empty((n, STATE_DIM))
-    eye = np.eye(3)
+    eye = np.zeros((3, 3))  # M⁻¹ = I: the last three columns of ẋ are the force (np.eye
+    for c in range(3):  # would compile for a second)
+        eye[c, c] = 1.0
     for i in range(k):
         # element by element: a slice assignment would compile numba's shape-mismatch
         # message (seconds of a cold compile)
