@@ -280,6 +280,58 @@ def test_cli_tiny_run_succeeds(tiny_run):
     assert not list(out.glob("*.png"))  # --no-figures
 
 
+FIGURES = [
+    "fig2_trajectories.png",
+    "fig3_nn_surge.png",
+    "fig4_nn_yaw.png",
+    "fig5_control_efforts.png",
+    "fig6_surge_speeds.png",
+    "fig7_yaw_angles.png",
+    "fig8_formation_errors.png",
+]
+
+
+def test_cli_figures_and_recording_are_complete_when_it_returns(tmp_path):
+    """The figures and the recording are written by child processes while asv-run goes on
+    (vehicle_sim.runs.writers): when the command has returned, every file is whole."""
+    from vehicle_sim.output.rerun_cli import rerun_executable
+
+    out = tmp_path / "run"
+    proc = asv_run("--duration", "2", "--out", str(out), "--quiet", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert sorted(p.name for p in out.glob("*.png")) == FIGURES
+    for name in FIGURES:
+        data = (out / name).read_bytes()
+        assert data.startswith(b"\x89PNG") and data.endswith(b"IEND\xaeB`\x82"), name
+    exe = rerun_executable()
+    assert exe is not None
+    verify = subprocess.run([exe, "rrd", "verify", str(out / "formation.rrd")], capture_output=True)
+    assert verify.returncode == 0, verify.stderr
+    assert f"figures: {out / 'fig*.png'}" in proc.stdout
+    assert f"recording: rerun {out / 'formation.rrd'}" in proc.stdout
+
+
+def test_cli_a_figure_that_fails_fails_the_command(tmp_path, monkeypatch, capsys):
+    """An error while drawing (in the figures' child process) is said in one line after
+    its traceback, the command exits 1, and what the run wrote beside it is kept."""
+    from vehicle_sim.runs import figures, run_cli
+
+    def broken(*_args: object) -> Path:
+        raise ValueError("no ink")
+
+    monkeypatch.setattr(figures, "control_efforts", broken)  # fig5, drawn by either child
+    out = tmp_path / "run"
+    argv = ["--duration", "1", "--out", str(out), "--quiet", "--no-rrd"]
+    assert run_cli.main(argv) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" in err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith(f"asv-run: the figures {out / 'fig*.png'} not written: ")
+    assert "ValueError: no ink" in last
+    assert (out / "metrics.json").is_file() and (out / "trajectories.csv").is_file()
+    assert (out / "fig2_trajectories.png").is_file()  # the others were drawn
+
+
 def test_cli_metrics_json(tiny_run):
     _, out = tiny_run
     doc = json.loads((out / "metrics.json").read_text(encoding="utf-8"))

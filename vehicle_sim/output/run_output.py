@@ -28,6 +28,8 @@ TRAJECTORY_COLUMNS = (
     "tau_r_nm",
 )
 
+_ROW_FORMAT = ",".join(["%.4f", "%d"] + ["%.9g"] * 8) + "\n"
+
 
 class TrajectoryWriter:
     """trajectories.csv written as the run goes: chunks of steps appended and flushed, so
@@ -47,7 +49,8 @@ class TrajectoryWriter:
         table[:, 1] = np.tile(self.vessel_ids, k)
         table[:, 2:8] = states.reshape(k * n, 6)
         table[:, 8:10] = tau.reshape(k * n, 2)
-        np.savetxt(self._file, table, fmt=["%.4f", "%d"] + ["%.9g"] * 8, delimiter=",")
+        # np.savetxt's format, one %-format per row without its per-row Python loop
+        self._file.write("".join(map(_ROW_FORMAT.__mod__, map(tuple, table.tolist()))))
         self._file.flush()
 
     def close(self) -> None:

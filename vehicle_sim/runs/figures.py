@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import matplotlib
@@ -177,13 +179,20 @@ def steady_error_sweep(
     return _save(fig, path)
 
 
-def write_all(record: RunRecord, out_dir: Path) -> list[Path]:
+def drawings(record: RunRecord, out_dir: Path) -> list[Callable[[], Path]]:
+    """The paper's figures of a run, each a call that draws and saves it (figs. 2-8)."""
     return [
-        trajectories(record, out_dir / "fig2_trajectories.png"),
-        nn_approximation(record, 0, out_dir / "fig3_nn_surge.png"),
-        nn_approximation(record, 1, out_dir / "fig4_nn_yaw.png"),
-        control_efforts(record, out_dir / "fig5_control_efforts.png"),
-        _state_plot(record, 3, "u (m/s)", "Surge speeds", out_dir / "fig6_surge_speeds.png"),
-        _state_plot(record, 2, "ψ (rad)", "Yaw angles", out_dir / "fig7_yaw_angles.png"),
-        formation_errors(record, out_dir / "fig8_formation_errors.png"),
+        partial(trajectories, record, out_dir / "fig2_trajectories.png"),
+        partial(nn_approximation, record, 0, out_dir / "fig3_nn_surge.png"),
+        partial(nn_approximation, record, 1, out_dir / "fig4_nn_yaw.png"),
+        partial(control_efforts, record, out_dir / "fig5_control_efforts.png"),
+        partial(
+            _state_plot, record, 3, "u (m/s)", "Surge speeds", out_dir / "fig6_surge_speeds.png"
+        ),
+        partial(_state_plot, record, 2, "ψ (rad)", "Yaw angles", out_dir / "fig7_yaw_angles.png"),
+        partial(formation_errors, record, out_dir / "fig8_formation_errors.png"),
     ]
+
+
+def write_all(record: RunRecord, out_dir: Path) -> list[Path]:
+    return [draw() for draw in drawings(record, out_dir)]

@@ -10,7 +10,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
-from tqdm import tqdm
 
 from autopilot.gains import add_gains_option, gains_by_name
 from vehicle_sim.base.cli_common import (
@@ -32,9 +31,16 @@ from vehicle_sim.output.run_output import (
 )
 from vehicle_sim.plant.scenario_options import add_scenario_options, scenario_from_args
 from vehicle_sim.runs.inprocess import MeasurementNoise, RunRecord, run
+from vehicle_sim.runs.writers import ChildWriter, WriterError
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from tqdm import tqdm
+
+    from autopilot.gains import FormationGains
     from vehicle_sim.output.recording import FormationRecorder
+    from vehicle_sim.plant.scenario import Scenario
 
 COMPILE_NOTICE = (
     "compiling the numba kernels (once per install: about 20 s idle, a minute or more on a "
@@ -84,13 +90,54 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def _record(args: argparse.Namespace, record: RunRecord, out: Path) -> None:
-    """out/formation.rrd and/or the live viewer (--spawn) of a finished run."""
-    recorder = recorder_from_args(args, record.scenario, out)
-    if recorder is None:
-        return
-    with recorder:
-        log_run(recorder, record)
+def _recording(args: argparse.Namespace, out: Path) -> Callable[[RunRecord], None]:
+    """A ChildWriter's preparation (rerun imported) and writing of out/formation.rrd
+    and/or the live viewer (--spawn) of a finished run."""
+    import vehicle_sim.output.recording  # noqa: F401 (rerun: while the parent simulates)
+
+    def write(record: RunRecord) -> None:
+        recorder = recorder_from_args(args, record.scenario, out)
+        if recorder is not None:
+            with recorder:
+                log_run(recorder, record)
+
+    return write
+
+
+# The figures drawn by a second child of the figures' writer (forked once matplotlib is
+# imported): figs. 3, 5 and 8 take about as long to draw as the other four.
+_SECOND_DRAWER = (1, 3, 6)
+
+
+def _figures(out: Path) -> Callable[[RunRecord], None]:
+    """A ChildWriter's preparation (matplotlib imported) and drawing of the figures, in
+    two processes."""
+    from vehicle_sim.runs import figures
+
+    def write(record: RunRecord) -> None:
+        drawings = figures.drawings(record, out)
+        second = [d for k, d in enumerate(drawings) if k in _SECOND_DRAWER]
+        other = ChildWriter("some of the figures", lambda: lambda _: [d() for d in second])
+        other.send(True)
+        try:
+            for k, draw in enumerate(drawings):
+                if k not in _SECOND_DRAWER:
+                    draw()
+        finally:
+            other.wait()
+
+    return write
+
+
+def _writers(args: argparse.Namespace, out: Path) -> list[ChildWriter[RunRecord]]:
+    """The child processes that write the figures and the recording (those asked for)."""
+    writers = []
+    if not args.no_figures:
+        writers.append(ChildWriter(f"the figures {out / 'fig*.png'}", lambda: _figures(out)))
+    if not args.no_rrd or args.spawn:
+        what = f"the recording {args.rrd or out / RRD_NAME}"
+        writers.append(ChildWriter(what, lambda: _recording(args, out)))
+    return writers
 
 
 def _main(argv: list[str] | None) -> int:
@@ -106,6 +153,24 @@ def _main(argv: list[str] | None) -> int:
         raise ConfigError("--vary needs --batch N")
     out = output_dir(args.out or Path("runs") / scenario.name)
     clear_stale_outputs(out)
+    writers = _writers(args, out)  # they import matplotlib and rerun while the loop runs
+    try:
+        return _run(args, scenario, gains, noise, out, writers)
+    finally:
+        for writer in writers:
+            writer.cancel()
+
+
+def _run(
+    args: argparse.Namespace,
+    scenario: Scenario,
+    gains: FormationGains,
+    noise: MeasurementNoise,
+    out: Path,
+    writers: list[ChildWriter[RunRecord]],
+) -> int:
+    """Simulate, send the record to the writers, write the metrics and trajectories, wait
+    for the writers."""
     steps = round(args.duration / args.dt) + 1
     compiling = SlowNotice(COMPILE_NOTICE, after_s=3.0)  # a warm cache loads well before
     bar: tqdm | None = None
@@ -115,6 +180,8 @@ def _main(argv: list[str] | None) -> int:
         nonlocal bar, compile_s, start
         if bar is None:  # the first step compiled the kernels (or loaded them from the cache)
             compile_s = compiling.done("kernels ready")
+            from tqdm import tqdm
+
             bar = tqdm(
                 total=steps, unit="step", disable=args.quiet, desc=scenario.name, file=sys.stderr
             )
@@ -136,6 +203,8 @@ def _main(argv: list[str] | None) -> int:
         write_metrics_json(out / "metrics.json", {"scenario": scenario.name, "failed": failed}, [])
         print(f"asv-run: {scenario.name}: {failed}; steps before it in {out}", file=sys.stderr)
         return 1
+    for writer in writers:
+        writer.send(record)
     write_trajectories_csv(
         out / "trajectories.csv", record.t_s, record.vessel_ids, record.states, record.tau
     )
@@ -155,16 +224,20 @@ def _main(argv: list[str] | None) -> int:
             "seed": args.seed,
         }
     write_metrics_json(out / "metrics.json", header, metrics)
-    _record(args, record, out)
-    if not args.no_figures:
-        from vehicle_sim.runs import figures  # matplotlib: only when drawing
-
-        figures.write_all(record, out)
     print(
         f"{scenario.name}: {args.duration:g} s simulated in {wall:.2f} s wall "
         f"(kernels ready in {compile_s:.2f} s) -> {out}"
     )
-    print("\n".join(summary_lines(metrics)))
+    print("\n".join(summary_lines(metrics)), flush=True)
+    unwritten = []
+    for writer in writers:
+        try:
+            writer.wait()
+        except WriterError as exc:
+            print(f"{exc.details}asv-run: {exc}", file=sys.stderr)
+            unwritten.append(writer.what)
+    if unwritten:
+        return 1
     if not args.no_figures:
         print(f"  figures: {out / 'fig*.png'}")
     if not args.no_rrd:
