@@ -440,7 +440,8 @@ def bench_startup(
     """Per source tree (`sources`, label -> tree), run alternated with the others: the
     time to the first step from an empty numba cache (a fresh install's first run:
     `compile_s` of `asv-run --duration 1 --no-figures --no-rrd`, and that process's wall
-    time), median of `cold_repeat`; then from its warm cache, median of `warm_repeat`: the
+    time), median of `cold_repeat` (0: not measured); then, after a run that is not
+    measured, from its warm cache, median of `warm_repeat`: the
     whole `asv-run --scenario paper-line --out DIR` process with figures and recording,
     without them, and the simulation loop inside it (`wall_s`). Checks that every tree
     writes the same metrics.json but for the timings, and the same trajectories.csv."""
@@ -461,6 +462,9 @@ def bench_startup(
                 wall, doc = _asv_run(src, tmp / f"cold-{label}-{k}", env, *args)
                 add(label, "cold_first_step_s", float(doc["compile_s"]))
                 add(label, "cold_process_s", wall)
+        for label, src in sources.items():  # unmeasured: fills the cache if cold_repeat is 0
+            env = {**base, "NUMBA_CACHE_DIR": str(tmp / f"numba-{label}-0")}
+            _asv_run(src, tmp / f"warm-up-{label}", env)
         for k in range(warm_repeat):
             for label, src in sources.items():
                 print(f"  warm {k + 1}/{warm_repeat}: {label}", file=sys.stderr)
@@ -482,6 +486,8 @@ def bench_startup(
     results: dict[str, dict[str, object]] = {}
     for label, values in runs.items():
         results[label] = {key: statistics.median(v) for key, v in values.items()}
+        for key in ("cold_first_step_s", "cold_process_s"):
+            results[label].setdefault(key, math.nan)
         results[label]["same_outputs_as_" + next(iter(outputs))] = outputs[label] == first
     return results
 

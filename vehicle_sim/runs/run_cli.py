@@ -175,18 +175,20 @@ def _run(
     compiling = SlowNotice(COMPILE_NOTICE, after_s=3.0)  # a warm cache loads well before
     bar: tqdm | None = None
     compile_s = start = 0.0
+    started = False
 
     def progress(k: int) -> None:
-        nonlocal bar, compile_s, start
-        if bar is None:  # the first step compiled the kernels (or loaded them from the cache)
+        nonlocal bar, compile_s, start, started
+        if not started:  # the first step compiled the kernels (or loaded them from the cache)
+            started = True
             compile_s = compiling.done("kernels ready")
-            from tqdm import tqdm
+            if not args.quiet:
+                from tqdm import tqdm
 
-            bar = tqdm(
-                total=steps, unit="step", disable=args.quiet, desc=scenario.name, file=sys.stderr
-            )
+                bar = tqdm(total=steps, unit="step", desc=scenario.name, file=sys.stderr)
             start = time.perf_counter()
-        bar.update(k - bar.n)
+        if bar is not None:
+            bar.update(k - bar.n)
 
     record = run(scenario, gains, args.duration, args.dt, progress=progress, noise=noise)
     wall = time.perf_counter() - start
