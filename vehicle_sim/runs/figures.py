@@ -6,23 +6,28 @@ from collections.abc import Callable
 from functools import partial
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
 
 from vehicle_sim.runs.inprocess import RunRecord
 
 
-def _save(fig: plt.Figure, path: Path) -> Path:
+def _subplots(*args: object, **kwargs: object) -> tuple[Figure, Axes | np.ndarray]:
+    """A figure and its axes (pyplot's subplots without pyplot: a figure that no window or
+    figure manager knows of, saved through the Agg canvas; pyplot costs a fifth of
+    matplotlib's import)."""
+    fig = Figure(figsize=kwargs.pop("figsize"))
+    return fig, fig.subplots(*args, **kwargs)
+
+
+def _save(fig: Figure, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=110, bbox_inches="tight")  # the legends outside the axes included
-    plt.close(fig)
     return path
 
 
-def _legend(ax: plt.Axes, **kwargs: object) -> None:
+def _legend(ax: Axes, **kwargs: object) -> None:
     """The legend outside the axes, to their right: it covers no data."""
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, **kwargs)
 
@@ -33,7 +38,7 @@ def _rows(record: RunRecord) -> dict[int, int]:
 
 def trajectories(record: RunRecord, path: Path) -> Path:
     """Figs. 2 and 9: the formation in the plane (east to the right, north up)."""
-    fig, ax = plt.subplots(figsize=(7, 6))
+    fig, ax = _subplots(figsize=(7, 6))
     rows = _rows(record)
     for v in record.scenario.vessels:
         xy = record.states[:, rows[v.id], :2]
@@ -61,7 +66,7 @@ def nn_approximation(record: RunRecord, channel: int, path: Path) -> Path:
     """Figs. 3 (surge, channel 0) and 4 (yaw, channel 1): NN output against the true f_i."""
     name, unit = (("surge", "N"), ("yaw", "N·m"))[channel]
     f = len(record.follower_ids)
-    fig, axes = plt.subplots(f, 1, figsize=(8, 1.8 * f + 0.6), sharex=True, squeeze=False)
+    fig, axes = _subplots(f, 1, figsize=(8, 1.8 * f + 0.6), sharex=True, squeeze=False)
     for j, ax in enumerate(axes[:, 0]):
         ax.plot(record.t_s, record.f_true[:, j, channel], "k-", lw=1.0, label="true f")
         ax.plot(record.t_s, record.nn_output[:, j, channel], "r--", lw=1.0, label="NN Ŵᵀσ(V̂ᵀξ)")
@@ -79,7 +84,7 @@ def nn_approximation(record: RunRecord, channel: int, path: Path) -> Path:
 def control_efforts(record: RunRecord, path: Path) -> Path:
     """Fig. 5: τ_u and τ_r of the followers."""
     rows = _rows(record)
-    fig, (a, b) = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
+    fig, (a, b) = _subplots(2, 1, figsize=(8, 5.5), sharex=True)
     for fid in record.follower_ids:
         a.plot(record.t_s, record.tau[:, rows[int(fid)], 0], lw=0.8, label=f"F{fid}")
         b.plot(record.t_s, record.tau[:, rows[int(fid)], 1], lw=0.8, label=f"F{fid}")
@@ -95,7 +100,7 @@ def control_efforts(record: RunRecord, path: Path) -> Path:
 
 def _state_plot(record: RunRecord, column: int, ylabel: str, title: str, path: Path) -> Path:
     rows = _rows(record)
-    fig, ax = plt.subplots(figsize=(8, 3.5))
+    fig, ax = _subplots(figsize=(8, 3.5))
     for v in record.scenario.vessels:
         y = record.states[:, rows[v.id], column]
         if column == 2:
@@ -113,7 +118,7 @@ def _state_plot(record: RunRecord, column: int, ylabel: str, title: str, path: P
 def formation_errors(record: RunRecord, path: Path) -> Path:
     """Fig. 8: position error of each follower (NN-DSC against model-based where both run)."""
     errors = record.follower_position_errors()
-    fig, ax = plt.subplots(figsize=(8, 3.5))
+    fig, ax = _subplots(figsize=(8, 3.5))
     for j, fid in enumerate(record.follower_ids):
         spec = record.scenario.vessel(int(fid))
         ax.plot(record.t_s, errors[:, j], lw=1.0, label=f"F{fid} ({spec.controller.value})")
@@ -131,7 +136,7 @@ def law_comparison(records: dict[str, RunRecord], path: Path) -> Path:
     (the runs of `records` share a scenario geometry: the same followers in the same order)."""
     first = next(iter(records.values()))
     f = len(first.follower_ids)
-    fig, axes = plt.subplots(f, 1, figsize=(8, 1.9 * f + 0.6), sharex=True, squeeze=False)
+    fig, axes = _subplots(f, 1, figsize=(8, 1.9 * f + 0.6), sharex=True, squeeze=False)
     for label, record in records.items():
         errors = record.follower_position_errors()
         for j, ax in enumerate(axes[:, 0]):
@@ -158,7 +163,7 @@ def steady_error_sweep(
     """Steady position error (mean over followers, min-max band) and the saturated fraction
     after 10 s (max over followers) against a swept parameter. `series[label]` holds the
     errors (len(x), F) and saturated fractions (len(x), F); `reference` an extra error curve."""
-    fig, (a, b) = plt.subplots(2, 1, figsize=(7.5, 6), sharex=True, height_ratios=(2, 1))
+    fig, (a, b) = _subplots(2, 1, figsize=(7.5, 6), sharex=True, height_ratios=(2, 1))
     for label, (err, sat) in series.items():
         (line,) = a.plot(x, err.mean(axis=1), "o-", lw=1.2, label=label)
         a.fill_between(x, err.min(axis=1), err.max(axis=1), color=line.get_color(), alpha=0.2)
