@@ -153,7 +153,7 @@ def _main(argv: list[str] | None) -> int:
         raise ConfigError("--vary needs --batch N")
     out = output_dir(args.out or Path("runs") / scenario.name)
     clear_stale_outputs(out)
-    writers = _writers(args, out)  # they import matplotlib and rerun while the loop runs
+    writers: list[ChildWriter[RunRecord]] = []  # started by _run at the first step
     try:
         return _run(args, scenario, gains, noise, out, writers)
     finally:
@@ -169,8 +169,8 @@ def _run(
     out: Path,
     writers: list[ChildWriter[RunRecord]],
 ) -> int:
-    """Simulate, send the record to the writers, write the metrics and trajectories, wait
-    for the writers."""
+    """Simulate, starting the writers at the first step; send them the record, write the
+    metrics and trajectories, wait for the writers."""
     steps = round(args.duration / args.dt) + 1
     compiling = SlowNotice(COMPILE_NOTICE, after_s=3.0)  # a warm cache loads well before
     bar: tqdm | None = None
@@ -182,6 +182,9 @@ def _run(
         if not started:  # the first step compiled the kernels (or loaded them from the cache)
             started = True
             compile_s = compiling.done("kernels ready")
+            # forked now, numba set up: the children import matplotlib and rerun while the
+            # loop runs, and the recording's needs no numba start-up of its own
+            writers.extend(_writers(args, out))
             if not args.quiet:
                 from tqdm import tqdm
 
