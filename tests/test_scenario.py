@@ -324,7 +324,7 @@ def test_cli_a_figure_that_fails_fails_the_command(tmp_path, monkeypatch, capsys
     argv = ["--duration", "1", "--out", str(out), "--quiet", "--no-rrd"]
     assert run_cli.main(argv) == 1
     err = capsys.readouterr().err
-    assert "Traceback" in err
+    assert "raise ValueError" in err  # the traceback from where it was raised
     last = err.strip().splitlines()[-1]
     assert last.startswith(f"asv-run: the figures {out / 'fig*.png'} not written: ")
     assert "ValueError: no ink" in last

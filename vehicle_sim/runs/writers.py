@@ -43,7 +43,8 @@ def _serve(conn: Connection, prepare: Prepare[T]) -> None:
     except KeyboardInterrupt:  # Ctrl-C reaches the whole process group: the parent says it
         return
     except BaseException as exc:  # any failure is the parent's to report
-        conn.send((f"{type(exc).__name__}: {exc}", traceback.format_exc()))
+        inner = exc.details if isinstance(exc, WriterError) else ""  # a child's own child
+        conn.send((f"{type(exc).__name__}: {exc}", inner + traceback.format_exc()))
         return
     conn.send(("", ""))
 
