@@ -11,6 +11,7 @@ child's error fails the command.
 from __future__ import annotations
 
 import contextlib
+import gc
 import multiprocessing
 import traceback
 from collections.abc import Callable
@@ -55,6 +56,8 @@ class ChildWriter(Generic[T]):
     def __init__(self, what: str, prepare: Prepare[T]) -> None:
         self.what = what
         context = multiprocessing.get_context("fork")  # the child shares what is imported
+        gc.freeze()  # the child's garbage collector then leaves the shared objects (and their
+        # pages) alone: no copy on write of the parent's heap, shorter collections
         self._conn, child = context.Pipe()
         self._proc = context.Process(target=_serve, args=(child, prepare))
         self._proc.start()
