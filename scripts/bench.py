@@ -413,12 +413,17 @@ def source_tree(rev: str, dest: Path) -> Path:
     return dest
 
 
-def _asv_run(src: Path, out: Path, env: dict[str, str], *extra: str) -> tuple[float, dict]:
-    """Wall time of a whole `asv-run --scenario paper-line` process of the tree `src`
-    (started in out's parent, so that the current directory shadows nothing); its
-    metrics.json."""
+def _cpu_of_children() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def _asv_run(src: Path, out: Path, env: dict[str, str], *extra: str) -> tuple[float, float, dict]:
+    """Wall time and CPU time (its processes' user + system: what a loaded machine shares
+    out) of a whole `asv-run --scenario paper-line` process of the tree `src` (started in
+    out's parent, so that the current directory shadows nothing); its metrics.json."""
     cmd = [sys.executable, "-m", "vehicle_sim.runs.run_cli", "--scenario", "paper-line"]
-    start = time.perf_counter()
+    cpu, start = _cpu_of_children(), time.perf_counter()
     subprocess.run(
         [*cmd, "--out", str(out), "--quiet", *extra],
         check=True,
@@ -427,7 +432,8 @@ def _asv_run(src: Path, out: Path, env: dict[str, str], *extra: str) -> tuple[fl
         capture_output=True,
     )
     wall = time.perf_counter() - start
-    return wall, json.loads((out / "metrics.json").read_text(encoding="utf-8"))
+    doc = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
+    return wall, _cpu_of_children() - cpu, doc
 
 
 def _without_timings(doc: dict) -> dict:
@@ -459,9 +465,10 @@ def bench_startup(
                 print(f"  cold {k + 1}/{cold_repeat}: {label}", file=sys.stderr)
                 env = {**base, "NUMBA_CACHE_DIR": str(tmp / f"numba-{label}-{k}")}
                 args = ("--duration", "1", "--no-figures", "--no-rrd")
-                wall, doc = _asv_run(src, tmp / f"cold-{label}-{k}", env, *args)
+                wall, cpu, doc = _asv_run(src, tmp / f"cold-{label}-{k}", env, *args)
                 add(label, "cold_first_step_s", float(doc["compile_s"]))
                 add(label, "cold_process_s", wall)
+                add(label, "cold_process_cpu_s", cpu)
         for label, src in sources.items():  # unmeasured: fills the cache if cold_repeat is 0
             env = {**base, "NUMBA_CACHE_DIR": str(tmp / f"numba-{label}-0")}
             _asv_run(src, tmp / f"warm-up-{label}", env)
@@ -470,8 +477,9 @@ def bench_startup(
                 print(f"  warm {k + 1}/{warm_repeat}: {label}", file=sys.stderr)
                 env = {**base, "NUMBA_CACHE_DIR": str(tmp / f"numba-{label}-0")}
                 out = tmp / f"full-{label}-{k}"
-                wall, doc = _asv_run(src, out, env)
+                wall, cpu, doc = _asv_run(src, out, env)
                 add(label, "process_s", wall)
+                add(label, "process_cpu_s", cpu)
                 add(label, "loop_s", float(doc["wall_s"]))
                 add(label, "warm_first_step_s", float(doc["compile_s"]))
                 outputs[label] = (
@@ -479,14 +487,14 @@ def bench_startup(
                     (out / "trajectories.csv").read_bytes(),
                 )
                 bare = tmp / f"bare-{label}-{k}"
-                add(
-                    label, "process_bare_s", _asv_run(src, bare, env, "--no-figures", "--no-rrd")[0]
-                )
+                wall, cpu, _ = _asv_run(src, bare, env, "--no-figures", "--no-rrd")
+                add(label, "process_bare_s", wall)
+                add(label, "process_bare_cpu_s", cpu)
     first = next(iter(outputs.values()))
     results: dict[str, dict[str, object]] = {}
     for label, values in runs.items():
         results[label] = {key: statistics.median(v) for key, v in values.items()}
-        for key in ("cold_first_step_s", "cold_process_s"):
+        for key in ("cold_first_step_s", "cold_process_s", "cold_process_cpu_s"):
             results[label].setdefault(key, math.nan)
         results[label]["same_outputs_as_" + next(iter(outputs))] = outputs[label] == first
     return results
@@ -496,9 +504,12 @@ def print_startup(results: dict[str, dict[str, object]], load: tuple[float, floa
     rows = [
         ("time to the first step, empty numba cache (s)", "cold_first_step_s", "{:.1f}"),
         ("its process, 1 s simulated, no figures (s)", "cold_process_s", "{:.1f}"),
+        ("  its CPU time (s)", "cold_process_cpu_s", "{:.1f}"),
         ("time to the first step, warm cache (s)", "warm_first_step_s", "{:.2f}"),
         ("asv-run paper-line, whole process, warm (s) [< 1.5]", "process_s", "{:.2f}"),
+        ("  its CPU time, every process (s)", "process_cpu_s", "{:.2f}"),
         ("  without figures and recording (s)", "process_bare_s", "{:.2f}"),
+        ("  its CPU time (s)", "process_bare_cpu_s", "{:.2f}"),
         ("  the simulation loop in it, 100 s (s)", "loop_s", "{:.3f}"),
     ]
     labels = list(results)
@@ -713,6 +724,7 @@ def main() -> int:
             "warm_first_step_s": startup["warm_first_step_s"],
             "asv_run_process_s": startup["process_s"],
             "asv_run_process_bare_s": startup["process_bare_s"],
+            "asv_run_process_cpu_s": startup["process_cpu_s"],
             "asv_run_loop_s": startup["loop_s"],
         }
     )
