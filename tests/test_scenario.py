@@ -344,6 +344,59 @@ def test_cli_trajectories_csv(tiny_run):
     np.testing.assert_array_equal(states[0, :, 3:], 0.0)
 
 
+def test_cli_diverging_run_fails_and_keeps_the_steps_before(tmp_path):
+    """A state that becomes non-finite is a failed run: one line, exit 1, the steps before kept.
+
+    Here a real divergence: a leader asked for 1e5 m/s with 1e6 N of thrust makes the quadratic
+    damping of D(ν) stiff beyond what RK4 at dt = 0.01 s can integrate."""
+    path = tmp_path / "diverges.toml"
+    path.write_text(
+        "[actuators]\nsurge_force_max_n = 1e6\nyaw_moment_max_nm = 1e6\n"
+        + LEADER.replace("speed_m_s = 0.3", "speed_m_s = 1e5")
+        + follower(1, 5),
+        encoding="utf-8",
+    )
+    out = tmp_path / "o"
+    proc = asv_run(
+        "--scenario", str(path), "--duration", "5", "--out", str(out), "--quiet", cwd=tmp_path
+    )  # fmt: skip
+    assert proc.returncode == 1, proc.stderr
+    assert "Traceback" not in proc.stderr
+    [line] = proc.stderr.splitlines()
+    assert "non-finite" in line and "diverged" in line and str(out) in line
+    doc = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
+    assert "diverged" in doc["failed"] and doc["followers"] == []
+    t, ids, states, _ = read_trajectories_csv(out / "trajectories.csv")
+    assert list(ids) == [1, 5]
+    assert 0 < len(t) < round(5 / 0.01)  # the steps before the divergence, every one finite
+    assert np.isfinite(states).all()
+    assert not list(out.glob("*.png")) and not (out / "formation.rrd").exists()
+
+
+def test_cli_clears_the_outputs_of_an_earlier_run_or_batch(tmp_path):
+    """A run into a directory of an earlier run or batch removes their files, and only theirs."""
+    out = tmp_path / "o"
+    out.mkdir()
+    earlier = ("runs.csv", "summary.json", "fig9_old.png", "sim.log", "metrics.json")
+    for name in (*earlier, "notes.txt"):
+        (out / name).write_text("earlier\n", encoding="utf-8")
+    proc = asv_run(
+        "--duration", "1", "--out", str(out), "--no-figures", "--no-rrd", "--quiet", cwd=tmp_path
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert sorted(p.name for p in out.iterdir()) == [
+        "metrics.json",
+        "notes.txt",
+        "trajectories.csv",
+    ]
+    assert "earlier" not in (out / "metrics.json").read_text(encoding="utf-8")
+    proc = asv_run(
+        "--batch", "2", "--duration", "1", "--out", str(out), "--quiet", cwd=tmp_path
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "runs.csv", "summary.json"]
+
+
 def test_trajectories_csv_round_trip(tmp_path):
     rng = np.random.default_rng(5)
     k, ids = 37, np.array([7, 2, 9])

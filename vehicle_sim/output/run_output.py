@@ -138,11 +138,14 @@ def summary_lines(followers: list[FollowerMetrics]) -> list[str]:
     return lines
 
 
-# What asv-run and asv-sitl write into a run directory (figures, recording parts, logs):
+# What asv-run (a run or a batch) and asv-sitl write into a run directory (figures, recording
+# parts, logs, a batch's tables):
 # removed when a new run starts there, so that no file of an earlier run is taken for its.
 RUN_OUTPUTS = (
     "metrics.json",
     "trajectories.csv",
+    "runs.csv",
+    "summary.json",
     "fig*.png",
     "*.rrd",
     "*.log",

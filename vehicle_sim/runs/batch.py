@@ -39,6 +39,7 @@ from vehicle_sim.base.arrays import FloatArray
 from vehicle_sim.base.cli_common import output_dir
 from vehicle_sim.base.errors import ConfigError
 from vehicle_sim.output.metrics import STEADY_FRACTION, TRANSIENT_S, converged
+from vehicle_sim.output.run_output import clear_stale_outputs
 from vehicle_sim.plant.dynamics import STATE_DIM
 from vehicle_sim.plant.los import formation_point, wrap_angle
 from vehicle_sim.plant.model import DisturbanceVariant
@@ -420,6 +421,7 @@ def main(
     varies = [Vary.parse(text) for text in args.vary]
     variants = make_variants(scenario, gains, args.batch, varies, args.seed, noise)
     out = output_dir(args.out or Path("runs") / f"{scenario.name}-batch")
+    clear_stale_outputs(out)
     steps = round(args.duration / args.dt) + 1
     desc = f"{scenario.name} x{args.batch}"
     with tqdm(total=steps, unit="step", disable=args.quiet, desc=desc) as bar:
