@@ -20,7 +20,15 @@ import pytest
 from MAVProxy.modules.mavproxy_signing import SigningModule
 from pymavlink import mavutil
 from sitl_helpers import ENV, SitlStack, bounded_run, port_plan, sitl_command
-from test_vehicle_link import FOLLOWER, LEADER, GroundStation, MavProxy, start_pair
+from test_vehicle_link import (
+    FOLLOWER,
+    LEADER,
+    GroundStation,
+    MavProxy,
+    ack_of,
+    param_named,
+    start_pair,
+)
 
 from vehicle_sim.base.errors import ConfigError
 from vehicle_sim.wire.modes import Mode
@@ -261,51 +269,59 @@ def test_only_signed_new_commands_are_taken_and_telemetry_is_signed(
         hb = _state_after(gcs, LEADER)
         assert not hb.base_mode & ARMED and hb.custom_mode == Mode.LEADER_PATH
 
-        # ARM: unsigned and wrongly signed refused; signed accepted; its replay refused
+        # ARM: unsigned and wrongly signed refused; signed accepted; its replay refused. Each
+        # refusal is shown by a signed request answered after it (the vessel takes its
+        # datagrams in order), not by waiting out a timeout.
+        def version_request() -> bool:
+            request = mavlink.MAV_CMD_REQUEST_MESSAGE
+            version = mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+            return gcs.command(LEADER, request, version) == mavlink.MAV_RESULT_ACCEPTED
+
+        def arm_command(station: GroundStation, arm: float) -> mavlink.MAVLink_message:
+            return station.codec.command_long_encode(LEADER, 1, ARM, 0, arm, 0, 0, 0, 0, 0, 0)
+
         for attacker in (unsigned, wrong):
-            assert attacker.command(LEADER, ARM, 1.0) is None
+            assert attacker.unanswered(
+                LEADER, arm_command(attacker, 1.0), ack_of(LEADER, ARM), version_request
+            )
         assert not _state_after(gcs, LEADER).base_mode & ARMED
-        arm = gcs.send(
-            LEADER, gcs.codec.command_long_encode(LEADER, 1, ARM, 0, 1, 0, 0, 0, 0, 0, 0)
-        )
+        arm = gcs.send(LEADER, arm_command(gcs, 1.0))
         assert gcs.wait_ack(LEADER, ARM) == mavlink.MAV_RESULT_ACCEPTED
         assert _state_after(gcs, LEADER).base_mode & ARMED
         assert gcs.command(LEADER, ARM, 0.0) == mavlink.MAV_RESULT_ACCEPTED
-        replayer.send_bytes(LEADER, arm)
-        assert replayer.wait_ack(LEADER, ARM) is None
+        assert replayer.unanswered(LEADER, arm, ack_of(LEADER, ARM), version_request)
         assert not _state_after(gcs, LEADER).base_mode & ARMED
 
         # SET_MODE (the message) likewise
         set_mode = mavlink.MAVLINK_MSG_ID_SET_MODE
         for attacker in (unsigned, wrong):
-            attacker.send(LEADER, attacker.codec.set_mode_encode(LEADER, CUSTOM, Mode.HOLD))
-            assert attacker.wait_ack(LEADER, set_mode) is None
+            to_hold = attacker.codec.set_mode_encode(LEADER, CUSTOM, Mode.HOLD)
+            assert attacker.unanswered(LEADER, to_hold, ack_of(LEADER, set_mode), version_request)
         assert _state_after(gcs, LEADER).custom_mode == Mode.LEADER_PATH
         hold = gcs.send(LEADER, gcs.codec.set_mode_encode(LEADER, CUSTOM, Mode.HOLD))
         assert gcs.wait_ack(LEADER, set_mode) == mavlink.MAV_RESULT_ACCEPTED
         assert _state_after(gcs, LEADER).custom_mode == Mode.HOLD
         gcs.send(LEADER, gcs.codec.set_mode_encode(LEADER, CUSTOM, Mode.LEADER_PATH))
         assert gcs.wait_ack(LEADER, set_mode) == mavlink.MAV_RESULT_ACCEPTED
-        replayer.send_bytes(LEADER, hold)
-        assert replayer.wait_ack(LEADER, set_mode) is None
+        assert replayer.unanswered(LEADER, hold, ack_of(LEADER, set_mode), version_request)
         assert _state_after(gcs, LEADER).custom_mode == Mode.LEADER_PATH
 
         # PARAM_SET likewise (the value read back with a signed PARAM_REQUEST_READ)
         name = "GCS_FS_TIMEOUT"  # 5 s; no ground-station HEARTBEAT here: no failsafe
+        real32 = mavlink.MAV_PARAM_TYPE_REAL32
 
         def timeout_s() -> float | None:
             return gcs.read_param(LEADER, name)
 
         for attacker in (unsigned, wrong):
-            assert attacker.set_param(LEADER, name, 30.0, tries=1) is None  # one attempt each
+            to_30 = attacker.codec.param_set_encode(LEADER, 1, name.encode(), 30, real32)
+            assert attacker.unanswered(LEADER, to_30, param_named(LEADER, name), timeout_s)
         assert timeout_s() == 5.0
         assert gcs.set_param(LEADER, name, 20.0) == 20.0
-        real32 = mavlink.MAV_PARAM_TYPE_REAL32
         set_30 = gcs.send(LEADER, gcs.codec.param_set_encode(LEADER, 1, name.encode(), 30, real32))
         assert gcs.wait_param(LEADER, name) == 30.0
         assert gcs.set_param(LEADER, name, 5.0) == 5.0
-        replayer.send_bytes(LEADER, set_30)
-        assert replayer.wait_param(LEADER, name) is None
+        assert replayer.unanswered(LEADER, set_30, param_named(LEADER, name), timeout_s)
         assert timeout_s() == 5.0
     finally:
         for station in (gcs, unsigned, wrong, replayer):

@@ -41,6 +41,20 @@ bearing_deg = -45.0
 GCS_SYSTEM_ID = 255
 
 
+def ack_of(vessel_id: int, command: int) -> Callable[[mavlink.MAVLink_message], bool]:
+    """Matches the COMMAND_ACK of `command` from `vessel_id`."""
+    return lambda m: (
+        m.get_type() == "COMMAND_ACK" and m.get_srcSystem() == vessel_id and m.command == command
+    )
+
+
+def param_named(vessel_id: int, name: str) -> Callable[[mavlink.MAVLink_message], bool]:
+    """Matches a PARAM_VALUE of `name` from `vessel_id`."""
+    return lambda m: (
+        m.get_type() == "PARAM_VALUE" and m.get_srcSystem() == vessel_id and m.param_id == name
+    )
+
+
 class GroundStation:
     """The test's ground station: one UDP socket where the vessels send telemetry."""
 
@@ -53,6 +67,7 @@ class GroundStation:
         self.vessel_ports = vessel_ports
         self.latest: dict[tuple[int, str], mavlink.MAVLink_message] = {}
         self.texts: list[tuple[int, str]] = []  # every STATUSTEXT received: (vessel, text)
+        self.received: list[mavlink.MAVLink_message] = []  # every message, in arrival order
 
     def close(self) -> None:
         self.sock.close()
@@ -76,15 +91,52 @@ class GroundStation:
                 data = self.sock.recv(2048)
             except TimeoutError:
                 continue
-            for msg in parse_datagram(self._parser, data):
-                if msg is None or isinstance(msg, mavlink.MAVLink_bad_data):
-                    continue
-                self.latest[(msg.get_srcSystem(), msg.get_type())] = msg
-                if msg.get_type() == "STATUSTEXT":
-                    self.texts.append((msg.get_srcSystem(), msg.text))
+            for msg in self._take(data):
                 if match(msg):
                     return msg
         return None
+
+    def _take(self, data: bytes) -> list[mavlink.MAVLink_message]:
+        """The messages of one datagram, noted in `latest`, `texts` and `received`."""
+        messages = [
+            m
+            for m in parse_datagram(self._parser, data)
+            if m is not None and not isinstance(m, mavlink.MAVLink_bad_data)
+        ]
+        for msg in messages:
+            self.latest[(msg.get_srcSystem(), msg.get_type())] = msg
+            if msg.get_type() == "STATUSTEXT":
+                self.texts.append((msg.get_srcSystem(), msg.text))
+        self.received.extend(messages)
+        return messages
+
+    def unanswered(
+        self,
+        vessel_id: int,
+        request: mavlink.MAVLink_message | bytes,
+        answer: Callable[[mavlink.MAVLink_message], bool],
+        barrier: Callable[[], object],
+    ) -> bool:
+        """Send `request`; True if no `answer` to it has come once `barrier`, a request made
+        after it (by another station or this one), is answered. The vessel takes its ground
+        link's datagrams in order and answers each at once, so an answer would be here by then:
+        a refusal is shown by an event, not by waiting out a timeout."""
+        mark = len(self.received)
+        if isinstance(request, bytes):
+            self.send_bytes(vessel_id, request)
+        else:
+            self.send(vessel_id, request)
+        assert barrier(), "the barrier request after it was not answered"
+        self.sock.setblocking(False)  # what is queued already, without waiting
+        try:
+            while True:
+                try:
+                    self._take(self.sock.recv(2048))
+                except BlockingIOError:
+                    break
+        finally:
+            self.sock.settimeout(0.1)
+        return not any(answer(m) for m in self.received[mark:])
 
     def wait_type(
         self,
@@ -112,14 +164,7 @@ class GroundStation:
     def wait_ack(self, vessel_id: int, command: int) -> int | None:
         """The MAV_RESULT of the next COMMAND_ACK of `command`, or None within 10 s (a bound
         for a loaded machine: an answer usually comes within milliseconds)."""
-        ack = self.wait_for(
-            lambda m: (
-                m.get_type() == "COMMAND_ACK"
-                and m.get_srcSystem() == vessel_id
-                and m.command == command
-            ),
-            10.0,
-        )
+        ack = self.wait_for(ack_of(vessel_id, command), 10.0)
         return None if ack is None else ack.result
 
     def set_param(self, vessel_id: int, name: str, value: float, tries: int = 3) -> float | None:
@@ -163,14 +208,7 @@ class GroundStation:
 
     def wait_param(self, vessel_id: int, name: str) -> float | None:
         """The value of the next PARAM_VALUE of `name`, or None within 2 s."""
-        reply = self.wait_for(
-            lambda m: (
-                m.get_type() == "PARAM_VALUE"
-                and m.get_srcSystem() == vessel_id
-                and m.param_id == name
-            ),
-            2.0,
-        )
+        reply = self.wait_for(param_named(vessel_id, name), 2.0)
         return None if reply is None else reply.param_value
 
     def read_param(self, vessel_id: int, name: str, tries: int = 3) -> float | None:
@@ -250,8 +288,15 @@ def test_arm_and_modes_answered_and_followed(fleet: GroundStation):
     custom = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     # refusals change nothing
     assert fleet.command(LEADER, arm, math.nan) == mavlink.MAV_RESULT_DENIED
-    assert fleet.command(LEADER, arm, 1.0, target=42) is None  # not addressed to it
-    assert fleet.command(LEADER, set_mode, custom, Mode.FAILSAFE) == mavlink.MAV_RESULT_DENIED
+
+    def failsafe_denied() -> bool:
+        return fleet.command(LEADER, set_mode, custom, Mode.FAILSAFE) == mavlink.MAV_RESULT_DENIED
+
+    not_to_it = fleet.codec.command_long_encode(42, 1, arm, 0, 1.0, 0, 0, 0, 0, 0, 0)
+    assert fleet.unanswered(LEADER, not_to_it, ack_of(LEADER, arm), failsafe_denied)
+    # the check sees an answer where there is one: the NaN ARM is answered (DENIED)
+    nan_arm = fleet.codec.command_long_encode(LEADER, 1, arm, 0, math.nan, 0, 0, 0, 0, 0, 0)
+    assert not fleet.unanswered(LEADER, nan_arm, ack_of(LEADER, arm), failsafe_denied)
     assert fleet.command(FOLLOWER, set_mode, custom, Mode.LEADER_PATH) == mavlink.MAV_RESULT_DENIED
     unsupported = mavlink.MAV_CMD_NAV_TAKEOFF  # a boat does not take off
     assert fleet.command(LEADER, unsupported) == mavlink.MAV_RESULT_UNSUPPORTED
@@ -303,7 +348,14 @@ def test_parameter_protocol(fleet: GroundStation):
     assert fleet.set_param(FOLLOWER, "FORM_RANGE_M", 1e6) == pytest.approx(2.0)
     assert fleet.set_param(FOLLOWER, "FORM_RANGE_M", math.nan) == pytest.approx(2.0)
     assert fleet.set_param(FOLLOWER, "FORM_LEADER", 3.0) == LEADER
-    assert fleet.set_param(FOLLOWER, "NO_SUCH_PARAM", 1.0, tries=1) is None  # never answered
+    unknown = fleet.codec.param_set_encode(
+        FOLLOWER, 1, b"NO_SUCH_PARAM", 1.0, mavlink.MAV_PARAM_TYPE_REAL32
+    )
+
+    def leader_read() -> bool:
+        return fleet.read_param(FOLLOWER, "FORM_LEADER") == LEADER
+
+    assert fleet.unanswered(FOLLOWER, unknown, param_named(FOLLOWER, "NO_SUCH_PARAM"), leader_read)
     assert any(
         vid == FOLLOWER and "unknown parameter 'NO_SUCH_PARAM'" in text for vid, text in fleet.texts
     ), fleet.texts
