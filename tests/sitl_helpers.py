@@ -650,6 +650,17 @@ class MavProxy:
         tail = "\n".join(self.lines[-30:])
         raise AssertionError(f"MAVProxy never printed {text!r}; its last lines:\n{tail}")
 
+    def ask(self, command: str, text: str, tries: int = 3, timeout_s: float = 10.0) -> str:
+        """Type `command` until MAVProxy prints `text` after it, as a user types it again when
+        no answer shows (a datagram to a busy MAVProxy can be dropped on a loaded machine)."""
+        for _ in range(tries - 1):
+            at = self.send(command)
+            try:
+                return self.wait(text, timeout_s, after=at)
+            except AssertionError:
+                continue
+        return self.wait(text, timeout_s, after=self.send(command))
+
     def close(self) -> None:
         self.proc.kill()
         self.proc.wait(10)

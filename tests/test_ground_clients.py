@@ -24,8 +24,9 @@ mavlink = mavutil.mavlink
 LEADER, FOLLOWER = 5, 1
 FLEET = (5, 1, 2, 3, 4)
 ORIGIN = GeoOrigin()
-# 5 waypoints ahead of paper-line's leader (it starts at N 4 E 0 heading north)
-WAYPOINTS_NE = ((12.0, 0.0), (20.0, 3.0), (28.0, 0.0), (36.0, -3.0), (44.0, 0.0))
+# 5 waypoints ahead of paper-line's leader (it starts at N 4 E 0 heading north), 5 m
+# apart with 22° turns: 25 m, about 85 s of simulated time at 0.3 m/s (30 s at --speed 3)
+WAYPOINTS_NE = ((9.0, 0.0), (14.0, 2.0), (19.0, 0.0), (24.0, -2.0), (29.0, 0.0))
 
 
 class UserGcs:
@@ -56,16 +57,54 @@ class UserGcs:
                 return m
         raise AssertionError(f"no {kind} from {sysid} in {timeout_s} s")
 
+    def ask(
+        self,
+        send: Callable[[], None],
+        kind: str,
+        sysid: int,
+        cond: Callable[[mavlink.MAVLink_message], bool] = lambda m: True,
+        tries: int = 5,
+    ) -> mavlink.MAVLink_message:
+        """Send a request until its answer comes, 5 s apart, as QGroundControl does (its
+        commands and mission requests are sent again when unanswered): on a loaded machine a
+        UDP datagram to a busy receiver can be dropped."""
+        for _ in range(tries - 1):
+            send()
+            try:
+                return self.wait(kind, sysid, cond, 5.0)
+            except AssertionError:
+                continue
+        send()
+        return self.wait(kind, sysid, cond, 5.0)
+
     def command(self, sysid: int, cmd: int, *params: float) -> int:
         p = [*params, *[0.0] * (7 - len(params))]
-        self.mav.command_long_send(sysid, 1, cmd, 0, *p)
-        ack = self.wait("COMMAND_ACK", sysid, lambda m: m.command == cmd, 10.0)
+        ack = self.ask(
+            lambda: self.mav.command_long_send(sysid, 1, cmd, 0, *p),
+            "COMMAND_ACK",
+            sysid,
+            lambda m: m.command == cmd,
+        )
         return ack.result
 
     def command_int(self, sysid: int, cmd: int, frame: int, lat: float, lon: float) -> int:
         x, y = (round(v * 1e7) if math.isfinite(v) else 2**31 - 1 for v in (lat, lon))
-        self.mav.command_int_send(sysid, 1, frame, cmd, 0, 0, -1, 1, 0, 0, x, y, 0)
-        return self.wait("COMMAND_ACK", sysid, lambda m: m.command == cmd, 10.0).result
+        ack = self.ask(
+            lambda: self.mav.command_int_send(sysid, 1, frame, cmd, 0, 0, -1, 1, 0, 0, x, y, 0),
+            "COMMAND_ACK",
+            sysid,
+            lambda m: m.command == cmd,
+        )
+        return ack.result
+
+    def mission_count(self, sysid: int, mission_type: int) -> int:
+        """MISSION_REQUEST_LIST of `mission_type`: the count its MISSION_COUNT gives."""
+        return self.ask(
+            lambda: self.mav.mission_request_list_send(sysid, 1, mission_type),
+            "MISSION_COUNT",
+            sysid,
+            lambda m: m.mission_type == mission_type,
+        ).count
 
     def upload(self, sysid: int, items: list[tuple[int, float, float, float]]) -> int:
         """(command, param2, north, east) items; item 0 home. The final MISSION_ACK type."""
@@ -138,8 +177,7 @@ def test_qgc_connect_bad_input_and_a_mission_flown(stack: tuple[SitlStack, UserG
     gcs.mav.param_request_list_send(LEADER, 1)
     gcs.wait("PARAM_VALUE", LEADER)
     for kind in (0, 1, 2):  # mission, fence, rally
-        gcs.mav.mission_request_list_send(LEADER, 1, kind)
-        assert gcs.wait("MISSION_COUNT", LEADER, lambda m, k=kind: m.mission_type == k).count == 0
+        assert gcs.mission_count(LEADER, kind) == 0
     gcs.mav.system_time_send(int(time.time() * 1e6), 0)
     gcs.wait("SYSTEM_TIME", LEADER)
     gcs.mav.timesync_send(0, 12345)
@@ -167,23 +205,25 @@ def test_qgc_connect_bad_input_and_a_mission_flown(stack: tuple[SitlStack, UserG
     assert gcs.upload(LEADER, [(wp, 0.0, 4.0, 0.0), (31010, 0.0, 0.0, 0.0)]) == (
         mavlink.MAV_MISSION_UNSUPPORTED
     )
-    gcs.mav.mission_request_list_send(LEADER, 1, 0)
-    assert gcs.wait("MISSION_COUNT", LEADER, lambda m: m.mission_type == 0).count == 0
+    assert gcs.mission_count(LEADER, 0) == 0
 
     # the mission: uploaded, read back, flown in AUTO by the leader with its formation
     assert gcs.upload(LEADER, mission) == mavlink.MAV_MISSION_ACCEPTED
-    gcs.mav.mission_request_list_send(LEADER, 1, 0)
-    assert gcs.wait("MISSION_COUNT", LEADER, lambda m: m.mission_type == 0).count == 6
+    assert gcs.mission_count(LEADER, 0) == 6
     arm = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
     for vid in FLEET:
         assert gcs.command(vid, arm, 1.0) == ok  # the user arms (--user-arms)
-    reached = []
-    for seq in range(1, 6):
-        m = gcs.wait("MISSION_ITEM_REACHED", LEADER, lambda m, s=seq: m.seq == s, 240.0)
-        reached.append(m.seq)
-    assert reached == [1, 2, 3, 4, 5]
-    current = gcs.wait("MISSION_CURRENT", LEADER, lambda m: m.mission_state == 5, 10.0)
+    armed = len(gcs.seen)
+    complete = mavlink.MISSION_STATE_COMPLETE
+    current = gcs.wait("MISSION_CURRENT", LEADER, lambda m: m.mission_state == complete, 300.0)
     assert current.total == 6
+    # flown in order: MISSION_CURRENT (1 Hz) went through every item; the MISSION_ITEM_REACHED
+    # that came (sent once each, as ArduPilot does: one can be lost to a busy receiver) in order
+    flown = [m for m in gcs.seen[armed:] if m.get_srcSystem() == LEADER]
+    current_seqs = [m.seq for m in flown if m.get_type() == "MISSION_CURRENT"]
+    assert current_seqs == sorted(current_seqs) and {1, 2, 3, 4, 5} <= set(current_seqs)
+    reached = [m.seq for m in flown if m.get_type() == "MISSION_ITEM_REACHED"]
+    assert reached and reached == sorted(set(reached)) and set(reached) <= {1, 2, 3, 4, 5}
     # the followers kept their formation (FORMATION, not FAILSAFE), errors reported
     for vid in (1, 2, 3, 4):
         assert gcs.wait("HEARTBEAT", vid).custom_mode == Mode.FORMATION
@@ -198,14 +238,14 @@ def test_qgc_connect_bad_input_and_a_mission_flown(stack: tuple[SitlStack, UserG
     assert math.hypot(still.x - last[0], still.y - last[1]) < 3.0
 
     # GUIDED by DO_REPOSITION (MAVSDK's goto_location): goes there and stops
-    lat, lon = ORIGIN.to_latlon(40.0, 8.0)
+    lat, lon = ORIGIN.to_latlon(35.0, 5.0)
     assert gcs.command_int(LEADER, reposition, frame, lat, lon) == ok
     gcs.wait("HEARTBEAT", LEADER, lambda m: m.custom_mode == Mode.GUIDED, 10.0)
     assert gcs.command(LEADER, speed, 1, 0.4) == ok
     gcs.wait(
         "LOCAL_POSITION_NED",
         LEADER,
-        lambda m: math.hypot(m.vx, m.vy) < 0.05 and math.hypot(m.x - 40.0, m.y - 8.0) < 3,
+        lambda m: math.hypot(m.vx, m.vy) < 0.05 and math.hypot(m.x - 35.0, m.y - 5.0) < 3,
         240.0,
     )
 
@@ -255,7 +295,7 @@ def test_mavsdk_health_modes_mission_hold_and_rtl(tmp_path: Path, record_propert
         # a raw mission (item 0 home, ArduPilot's convention), started
         frame = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
         items = []  # MAVSDK wants exactly one item with current = 1: home's
-        for seq, (north, east) in enumerate(((4.0, 0.0), (14.0, 0.0), (22.0, 3.0))):
+        for seq, (north, east) in enumerate(((4.0, 0.0), (10.0, 0.0), (16.0, 2.0))):
             lat, lon = ORIGIN.to_latlon(north, east)
             items.append(
                 MissionItem(
@@ -282,7 +322,7 @@ def test_mavsdk_health_modes_mission_hold_and_rtl(tmp_path: Path, record_propert
         def north() -> float:
             return telemetry.position_velocity_ned().position.north_m
 
-        _until(lambda: north() > 13.0, 240.0, "the leader flies to waypoint 1")
+        _until(lambda: north() > 9.0, 240.0, "the leader flies to waypoint 1")
         action = Action(leader)
         action.hold()
         _until(lambda: telemetry.flight_mode() == FlightMode.HOLD, 10.0, "HOLD shown")
@@ -375,27 +415,33 @@ def test_mavproxy_flies_a_mission_guided_and_setspeed(tmp_path: Path, record_pro
         mavproxy = MavProxy(f"udpin:{HOST}:{ports.spare}", state)
         for vid in FLEET:
             mavproxy.wait(f"Detected vehicle {vid}:1", 90.0)
-        at = mavproxy.send(f"vehicle {LEADER}")
-        mavproxy.send("mode HOLD")
-        mavproxy.wait("Mode HOLD", after=at)
+        mavproxy.send(f"vehicle {LEADER}")
+        mavproxy.ask("mode HOLD", "Mode HOLD")
         at = mavproxy.send(f"wp load {plan}")
         mavproxy.wait("Sent all 6 waypoints", 30.0, after=at)
         for vid in FLEET:  # the user arms every vessel (--user-arms)
-            at = mavproxy.send(f"vehicle {vid}")
-            mavproxy.send("arm throttle")
-            mavproxy.wait("COMPONENT_ARM_DISARM: ACCEPTED", after=at)
+            mavproxy.send(f"vehicle {vid}")
+            mavproxy.ask("arm throttle", "COMPONENT_ARM_DISARM: ACCEPTED")
         mavproxy.send(f"vehicle {LEADER}")
-        at = mavproxy.send("mode AUTO")
-        mavproxy.wait("Mode AUTO", after=at)
+        mavproxy.ask("mode AUTO", "Mode AUTO")
 
-        def reached(seq: int) -> Callable[[mavlink.MAVLink_message], bool]:
-            return lambda m: m.get_type() == "MISSION_ITEM_REACHED" and m.seq == seq
+        def current(m: mavlink.MAVLink_message) -> bool:  # the leader's, once it has the plan
+            return (
+                m.get_type() == "MISSION_CURRENT" and m.get_srcSystem() == LEADER and m.total == 6
+            )
 
-        last = tlog.wait(reached(5), 900.0, "MISSION_ITEM_REACHED 5 in the tlog")
+        complete = mavlink.MISSION_STATE_COMPLETE
+        last = tlog.wait(
+            lambda m: current(m) and m.mission_state == complete, 900.0, "mission complete (tlog)"
+        )
         log = tlog.poll()
+        # flown in order: MISSION_CURRENT (1 Hz) went through every item; the
+        # MISSION_ITEM_REACHED that came (each sent once, as ArduPilot does) in order
+        seqs = [m.seq for m in log if current(m)]
+        assert seqs == sorted(seqs) and {1, 2, 3, 4, 5} <= set(seqs)
         order = [m.seq for m in log if m.get_type() == "MISSION_ITEM_REACHED"]
-        assert order == [1, 2, 3, 4, 5]
-        first = next(m for m in log if reached(1)(m))
+        assert order and order == sorted(set(order)) and set(order) <= {1, 2, 3, 4, 5}
+        first = next(m for m in log if current(m) and m.seq >= 2)  # item 1 reached
         # the followers through the mission: FORMATION, and their range error
         during = [
             abs(m.value)
@@ -424,11 +470,9 @@ def test_mavproxy_flies_a_mission_guided_and_setspeed(tmp_path: Path, record_pro
         tlog.wait(_still_near(*WAYPOINTS_NE[-1], 3.0), 300.0, "stopped at the last waypoint")
 
         # setspeed, then GUIDED to a point: there at the new speed, and stopped
-        at = mavproxy.send("setspeed 0.45")
-        mavproxy.wait("ACCEPTED", after=at)
-        at = mavproxy.send("mode GUIDED")
-        mavproxy.wait("Mode GUIDED", after=at)
-        target = (32.0, 6.0)
+        mavproxy.ask("setspeed 0.45", "ACCEPTED")
+        mavproxy.ask("mode GUIDED", "Mode GUIDED")
+        target = (37.0, -4.0)
         lat, lon = ORIGIN.to_latlon(*target)
         mavproxy.send(f"guided {lat:.8f} {lon:.8f} 0")
         tlog.wait(

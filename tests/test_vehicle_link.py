@@ -413,12 +413,10 @@ def test_mavproxy_detects_arms_commands_and_sets_parameters(tmp_path: Path, sitl
         )
         gcs.wait_type(FOLLOWER, "LOCAL_POSITION_NED", lambda m: _speed(m) > 0.1, 30.0)
 
-        at = mavproxy.send("mode HOLD")
-        mavproxy.wait("Mode HOLD", after=at)
+        mavproxy.ask("mode HOLD", "Mode HOLD")
         gcs.wait_type(FOLLOWER, "HEARTBEAT", lambda m: m.custom_mode == Mode.HOLD)
         gcs.wait_type(FOLLOWER, "LOCAL_POSITION_NED", lambda m: _speed(m) < 0.05, 60.0)
-        at = mavproxy.send("mode FOLLOW")
-        mavproxy.wait("Mode FOLLOW", after=at)
+        mavproxy.ask("mode FOLLOW", "Mode FOLLOW")
         gcs.wait_type(FOLLOWER, "HEARTBEAT", lambda m: m.custom_mode == Mode.FORMATION)
 
         at = mavproxy.send("param show FORM_RANGE_M")
