@@ -540,22 +540,29 @@ def _prepare_signing(args: argparse.Namespace) -> None:
 def _start_gcs(
     args: argparse.Namespace, scenario: Scenario, out: Path, stack: Stack, placement: Placement
 ) -> subprocess.Popen[str]:
-    """The ground station, in this terminal with --gcs, else headless once it is ready."""
+    """The ground station, in this terminal with --gcs, else headless (its readiness is
+    awaited beside the simulator's, in `_start_fleet`)."""
     argv = gcs_argv(args, scenario, out, placement)
     if args.gcs:
         return stack.start("gcs", PROGRAMS["gcs"][1], argv, terminal=True)
-    gcs = stack.start("gcs", PROGRAMS["gcs"][1], argv, pipe_stdout=True)
-    _wait_ready(stack, "gcs", gcs)
-    return gcs
+    return stack.start("gcs", PROGRAMS["gcs"][1], argv, pipe_stdout=True)
 
 
 def _start_fleet(
-    args: argparse.Namespace, scenario: Scenario, out: Path, stack: Stack, placement: Placement
+    args: argparse.Namespace,
+    scenario: Scenario,
+    out: Path,
+    stack: Stack,
+    placement: Placement,
+    gcs: subprocess.Popen[str],
 ) -> tuple[subprocess.Popen[str], dict[int, list[str]]]:
-    """The simulator (ready), the router if there is one (ready), one autopilot per
-    vessel; the simulator's process and each vessel's autopilot arguments."""
+    """The simulator and the headless ground station (both ready: they start side by side,
+    so that neither waits for the other's imports), the router if there is one (ready),
+    one autopilot per vessel; the simulator's process and each vessel's autopilot arguments."""
     sim_args = sim_argv(args, out, placement)
     sim = stack.start("sim", PROGRAMS["sim"][1], sim_args, pipe_stdout=True)
+    if not args.gcs:
+        _wait_ready(stack, "gcs", gcs)  # listening before any vessel exists
     _wait_ready(stack, "sim", sim)
     if placement.router_endpoint is not None:
         router_args = router_argv(placement)
@@ -704,7 +711,7 @@ def _run(
     placement: Placement,
 ) -> int:
     gcs = _start_gcs(args, scenario, out, stack, placement)
-    sim, autopilot_args = _start_fleet(args, scenario, out, stack, placement)
+    sim, autopilot_args = _start_fleet(args, scenario, out, stack, placement, gcs)
     schedule = FaultSchedule(process_faults, stack, autopilot_args)
     steps = round(args.duration / args.dt) + 1
     bar = tqdm(
