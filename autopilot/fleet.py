@@ -150,7 +150,10 @@ class FleetControl:
 
     def warm_up(self, dt_s: float) -> None:
         """One throw-away step from the start poses, then reset: compiles (or loads from
-        numba's cache) every kernel before the first real step, which must be fast."""
+        numba's cache) every kernel before the first real step, which must be fast.
+        Gains whose Euler step diverges at dt_s are a ConfigError (`FormationGains.check_step`)."""
+        for g in set(self.formation.row_gains):
+            g.check_step(dt_s)
         x0 = self.scenario.initial_states()
         rows = [self.scenario.index[v.id] for v in self.vessels]
         leaders = [self.scenario.index[v.leader] for v in self.followers if v.leader is not None]

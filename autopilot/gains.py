@@ -112,6 +112,27 @@ class FormationGains:
         if self.hidden_neurons < 1:
             raise ConfigError("gain hidden_neurons must be at least 1")
 
+    def check_step(self, dt_s: float) -> None:
+        """Refuse a control step dt_s at which the explicit Euler step of a linear term of the
+        controller's own states diverges: x' = −a·x + … needs a·dt < 2 (the leakage of (20)
+        and (42), the DSC filters (23), (30) and the command filter). A ConfigError names it."""
+        rates = {
+            "gamma_varrho*k_varrho of (20)": self.gamma_varrho * self.k_varrho,
+            "gamma_w*k_w of (42)": self.gamma_w * self.k_w,
+            "gamma_v*k_v of (42)": self.gamma_v * self.k_v,
+            "1/gamma1_s of (23)": 1.0 / self.gamma1_s,
+            "1/gamma2_s of (23)": 1.0 / self.gamma2_s,
+            "1/gamma3_s of (30)": 1.0 / self.gamma3_s,
+            "command_filter_c": self.command_filter_c,
+        }
+        for name, rate in rates.items():
+            if rate * dt_s >= 2.0:
+                raise ConfigError(
+                    f"gains: {name} = {rate:g} 1/s with dt {dt_s:g} s gives {rate * dt_s:g} >= 2, "
+                    "where the explicit Euler step of the controller diverges "
+                    f"(need {name} < {2.0 / dt_s:g} 1/s)"
+                )
+
     def for_chained(self) -> FormationGains:
         """The gains of a follower whose leader is a follower, (S3)."""
         return replace(self, chained=True)

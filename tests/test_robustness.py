@@ -251,3 +251,31 @@ def test_one_fleetcontrol_per_vessel_is_the_inprocess_loop_bit_for_bit():
             tau[i] = fleet.step(x[[i]], leader, DT).tau[0]
         np.testing.assert_array_equal(tau, rec.tau[k])
         previous, x = x, dyn.rk4_step(k * DT, x, tau, DT)
+
+
+# --- gains whose explicit Euler step diverges --------------------------------------------------
+
+
+def test_check_step_refuses_a_leakage_the_euler_step_cannot_hold():
+    """x' = −a·x + … by explicit Euler diverges once a·dt ≥ 2: k_varrho = 5 with Γ_ϱ = 100 at
+    dt = 0.01 s is 5 (it gave NaN); both presets are far inside (Γ_ϱ·k_ϱ·dt = 0.5)."""
+    DEFAULT.check_step(DT)
+    PAPER.check_step(DT)
+    with pytest.raises(ConfigError) as info:
+        DEFAULT.with_values(k_varrho=5.0).check_step(DT)
+    message = str(info.value)
+    assert "gamma_varrho*k_varrho of (20) = 500" in message and "\n" not in message
+    DEFAULT.with_values(k_varrho=1.99).check_step(DT)  # 1.99 < 2: stable
+    with pytest.raises(ConfigError, match="1/gamma3_s of"):
+        DEFAULT.with_values(gamma3_s=0.004).check_step(DT)
+
+
+def test_cli_refuses_an_unstable_gain_with_one_line_and_exit_2(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-m", "vehicle_sim.runs.run_cli", "--scenario", "paper-line", "--batch",
+         "2", "--vary", "k_varrho=5", "--duration", "1", "--quiet", "--out", str(tmp_path / "o")],
+        capture_output=True, text=True, cwd=tmp_path, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("asv-run: ") and "k_varrho" in lines[0]

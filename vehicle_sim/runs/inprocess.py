@@ -210,6 +210,8 @@ class ClosedLoop:
     ) -> None:
         self.runs = tuple(runs)
         self.dt_s = dt_s
+        for r in self.runs:
+            r.gains.check_step(dt_s)
         first = self.runs[0].scenario
         n = len(first.vessels)
         self.fleet = FleetControl.stacked([(r.scenario, r.gains) for r in self.runs], leader_gains)
