@@ -32,6 +32,8 @@ The `default` preset adds, for every law (README, "Formation robustness"; all of
     (S4) c = η = min(1, z/z_ref), z = U/|v/r| of the hull; (19) − Δ̂_L if η < 1
     (S5) (19) on ŝ instead of s                                   measurement noise
     (S6) k_ν1 → k_ν1 (1 + β(1 − w)), w of (S2), in (41) and (54)   at rest
+    (S7) the part of −B⁻¹k_s s_e across −Δ̂_L (the leader's estimated velocity) scaled by
+         min(1, χ/η), η of (S4)                                    across-track gain
 
 so the observer (O1)-(O2) runs for every follower of that preset (only (O4) followers
 report Δ̂ in FormationOutput).
@@ -97,6 +99,7 @@ class _Gains(NamedTuple):
     feedforward: bool  # (S3): (19) − Δ̂_L
     on_s_hat: bool  # (S5): (19) on the observer's ŝ
     rest_k_nu: float  # (S6): k_ν1·(1 + rest_k_nu·(1 − w))
+    cross_scale: float  # (S7): across-track gain / along-track gain, min(1, χ/η)
     l1_1: float  # L1 of (O1), 1/s
     l1_2: float
     l2_1: float  # L2 of (O2), 1/s²
@@ -163,6 +166,7 @@ def _kernel_gains(gains: FormationGains, limits: ActuatorLimits, model: VesselMo
         feedforward=scale < 1.0 and gains.chain_feedforward,
         on_s_hat=gains.law_19_on_s_hat,
         rest_k_nu=gains.rest_k_nu_gain,
+        cross_scale=min(1.0, gains.cross_track_scale / hull_scale(gains, model)),
         l1_1=eso_l1[0],
         l1_2=eso_l1[1],
         l2_1=eso_l2[0],
@@ -283,6 +287,15 @@ def _virtual(
         # (20): ϱ̂' = Γ_ϱ[Y1 Bᵀ s_e − k_ϱ ϱ̂]
         vr_dot0 = g.gamma_varrho * (y0 * seb0 - g.k_varrho * varrho_hat[0])
         vr_dot1 = g.gamma_varrho * (y1 * seb1 - g.k_varrho * varrho_hat[1])
+    lead = math.hypot(delta_l_hat[0], delta_l_hat[1])
+    if g.cross_scale < 1.0 and lead > g.deadband:
+        # (S7): the part of the correction −B⁻¹k_s s_e = [k_s1 ρ_e, ρ k_s2 λ_e] across the
+        # leader's estimated velocity −Δ̂_L scaled by cross_scale, faded in as w of (S2)
+        ch, sh = -delta_l_hat[0] / lead, -delta_l_hat[1] / lead  # its direction, LOS frame
+        fade = min(1.0, (lead - g.deadband) / g.ramp) if g.ramp > 0.0 else 1.0
+        across = (1.0 - g.cross_scale) * fade * (ch * rho * k_s2 * se1 - sh * k_s1 * se0)
+        w0 += sh * across
+        w1 -= ch * across
     # (21), unwrapped against ψ_ref (controller_notes pitfall 2)
     offset = wrap(lam + math.atan2(w1, w0) - psi_ref)
     if g.reverse_surge and abs(offset) > 0.5 * math.pi and math.hypot(w0, w1) < g.reverse_max:

@@ -88,6 +88,10 @@ class FormationGains:
     # deadband + ramp, 0 below the deadband): a follower of a stopped leader holds still
     # against τ_w (0: off).
     rest_k_nu_gain: float = 0.0
+    # (S7) (beyond the paper): the kinematic gain across the leader's estimated velocity −Δ̂_L
+    # (across-track) is min(1, cross_track_scale/η) times the one along it, η of (S4) (which
+    # lowers both already); 1: the isotropic k_s of (19).
+    cross_track_scale: float = 1.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -192,6 +196,7 @@ DEFAULT = replace(
     hull_zero_ref_rad_s=0.65,
     law_19_on_s_hat=True,
     rest_k_nu_gain=2.0,
+    cross_track_scale=0.93,
 )
 
 PRESETS: dict[str, FormationGains] = {"paper": PAPER, "default": DEFAULT}

@@ -14,12 +14,13 @@ import numpy as np
 import pytest
 
 from autopilot.fleet import FleetControl
+from autopilot.formation_controller import _gain_table, _virtual
 from autopilot.gains import DEFAULT, PAPER
 from vehicle_sim.base.errors import ConfigError
 from vehicle_sim.output.metrics import SPIN_REV_MAX, converged, net_turn_rev
 from vehicle_sim.output.run_output import fleet_metrics
 from vehicle_sim.plant.dynamics import Dynamics
-from vehicle_sim.plant.model import DO_PAN, MIC2004, sway_zero_rad_s
+from vehicle_sim.plant.model import DO_PAN, MIC2004, ActuatorLimits, sway_zero_rad_s
 from vehicle_sim.plant.paths import PathEnd, WaypointPath
 from vehicle_sim.plant.scenario import load_scenario, parse_scenario
 from vehicle_sim.runs.inprocess import run
@@ -86,6 +87,46 @@ def test_paper_gains_spin_and_are_flagged_not_converged():
         spin = abs(m.steady_net_turn_rev - m.steady_leader_net_turn_rev) >= SPIN_REV_MAX
         assert spin or m.saturated_fraction_after_10s > 0.05
         assert m.steady_pos_err_rms_m < 1.0  # which looks like a formation
+
+
+def test_s7_scales_only_the_correction_across_the_leaders_velocity():
+    """(S7) in the kinematic step (O4): the leader's estimated velocity −Δ̂_L = 0.3 m/s along
+    the LOS; a range error (along it) gets the full k_s, a bearing error (across it) χ·k_s."""
+    s_c = np.array([2.0, 0.0])
+    leader = np.array([-0.3, 0.0])  # Δ̂_L, LOS frame
+
+    def virtual(chi: float, rho: float, lam: float):
+        g = _gain_table([DEFAULT.with_values(cross_track_scale=chi)], ActuatorLimits(), DO_PAN)
+        return _virtual(g[0], rho, lam, s_c, s_c, np.zeros(2), True, leader, 0.0)
+
+    for chi in (1.0, 0.5):
+        along = virtual(chi, 2.1, 0.0)  # 0.1 m too far: ū = 0.3 + k_s·0.1, straight on
+        assert along[6] == pytest.approx(0.0, abs=1e-12)
+        assert along[7] == pytest.approx(0.4, abs=1e-12)
+    # 0.1 m across (ρ·λ_e): ω̄ = (0.3, χ·0.1), ψ̄ = λ + atan2(χ·0.1, 0.3)
+    for chi in (1.0, 0.5):
+        across = virtual(chi, 2.0, 0.05)
+        assert across[6] == pytest.approx(0.05 + math.atan2(chi * 0.1, 0.3), abs=1e-12)
+
+
+def test_s7_acts_on_the_do_pan_hull_and_not_where_s4_lowers_k_s_more():
+    """χ_eff = min(1, χ/η): 0.93 on Do & Pan (η = 1), 1 on mic2004 (η = 0.33), 1 in `paper`."""
+    limits = ActuatorLimits()
+    assert _gain_table([DEFAULT], limits, DO_PAN)[0]["cross_scale"] == pytest.approx(0.93)
+    assert _gain_table([DEFAULT], limits, MIC2004)[0]["cross_scale"] == 1.0
+    assert _gain_table([PAPER], limits, DO_PAN)[0]["cross_scale"] == 1.0
+
+
+def test_s7_keeps_paper_line_below_0_3_rad_s_at_the_same_error():
+    """paper-line, nn-dsc: steady max |r| 0.303 rad/s with the isotropic k_s (χ = 1), 0.286
+    with (S7); the steady errors (the along-track U/k_s) move by less than 0.005 m."""
+    iso = suite_metrics("paper-line", DEFAULT.with_values(cross_track_scale=1.0))
+    s7 = suite_metrics("paper-line", DEFAULT)
+    assert max(m.steady_abs_r_max_rad_s for m in iso) > 0.3
+    assert max(m.steady_abs_r_max_rad_s for m in s7) < 0.295
+    for a, b in zip(iso, s7, strict=True):
+        assert b.converged
+        assert b.steady_pos_err_rms_m == pytest.approx(a.steady_pos_err_rms_m, abs=0.005)
 
 
 def test_hull_zero_of_the_two_hulls():
