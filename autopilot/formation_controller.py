@@ -34,6 +34,8 @@ The `default` preset adds, for every law (README, "Formation robustness"; all of
     (S6) k_ν1 → k_ν1 (1 + β(1 − w)), w of (S2), in (41) and (54)   at rest
     (S7) the part of −B⁻¹k_s s_e across −Δ̂_L (the leader's estimated velocity) scaled by
          min(1, χ/η), η of (S4)                                    across-track gain
+    (S8) a chained follower's (O1) with ω of its own u_d, not the measured u: Δ̂_L then
+         also holds its kinetic lag (u − u_d), which (S3)'s −Δ̂_L feeds forward
 
 so the observer (O1)-(O2) runs for every follower of that preset (only (O4) followers
 report Δ̂ in FormationOutput).
@@ -99,6 +101,7 @@ class _Gains(NamedTuple):
     feedforward: bool  # (S3): (19) − Δ̂_L
     on_s_hat: bool  # (S5): (19) on the observer's ŝ
     rest_k_nu: float  # (S6): k_ν1·(1 + rest_k_nu·(1 − w))
+    eso_u_d: bool  # (S8): ω of (O1) from the own u_d instead of the measured u
     cross_scale: float  # (S7): across-track gain / along-track gain, min(1, χ/η)
     l1_1: float  # L1 of (O1), 1/s
     l1_2: float
@@ -166,6 +169,7 @@ def _kernel_gains(gains: FormationGains, limits: ActuatorLimits, model: VesselMo
         feedforward=scale < 1.0 and gains.chain_feedforward,
         on_s_hat=gains.law_19_on_s_hat,
         rest_k_nu=gains.rest_k_nu_gain,
+        eso_u_d=gains.chained and gains.chain_eso_on_u_d,
         cross_scale=min(1.0, gains.cross_track_scale / hull_scale(gains, model)),
         l1_1=eso_l1[0],
         l1_2=eso_l1[1],
@@ -326,7 +330,8 @@ def _eso(
     s_hat: FloatArray,
     delta_l_hat: FloatArray,
 ) -> tuple[float, float, float, float, float, float]:
-    """The observer of one follower from own ψ, u, v and the measured s = [ρ, λ].
+    """The observer of one follower from own ψ, u, v and the measured s = [ρ, λ] (u is u_d
+    for a chained follower with (S8)).
 
     Returns the derivatives of ŝ (O1) and Δ̂_L (O2), and Δ̂ of (O3).
     """
@@ -477,7 +482,7 @@ def formation_kernel(
         varrho_n[f, 1] = varrho_hat[f, 1] + dt * vrd1
         if observer[f] or g.schedule_ref > 0.0 or g.feedforward or g.on_s_hat:  # (S1), (S3), (S5)
             shd0, shd1, dld0, dld1, dh0, dh1 = _eso(
-                g, s[f, 0], s[f, 1], psi[f], u, v, s_hat[f], delta_l_hat[f]
+                g, s[f, 0], s[f, 1], psi[f], u_d[f] if g.eso_u_d else u, v, s_hat[f], delta_l_hat[f]
             )
             if observer[f]:
                 delta_hat[f, 0], delta_hat[f, 1] = dh0, dh1

@@ -92,6 +92,10 @@ class FormationGains:
     # (across-track) is min(1, cross_track_scale/η) times the one along it, η of (S4) (which
     # lowers both already); 1: the isotropic k_s of (19).
     cross_track_scale: float = 1.0
+    # (S8) (beyond the paper): a chained follower's observer (O1) writes ω of (12) with its own
+    # u_d instead of the measured u, so that Δ̂_L holds its leader's velocity and its own
+    # kinetic lag (u − u_d) together, and (S3)'s feed-forward −Δ̂_L removes both.
+    chain_eso_on_u_d: bool = False
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -197,6 +201,7 @@ DEFAULT = replace(
     law_19_on_s_hat=True,
     rest_k_nu_gain=2.0,
     cross_track_scale=0.93,
+    chain_eso_on_u_d=True,
 )
 
 PRESETS: dict[str, FormationGains] = {"paper": PAPER, "default": DEFAULT}

@@ -20,9 +20,10 @@ from vehicle_sim.base.errors import ConfigError
 from vehicle_sim.output.metrics import SPIN_REV_MAX, converged, net_turn_rev
 from vehicle_sim.output.run_output import fleet_metrics
 from vehicle_sim.plant.dynamics import Dynamics
+from vehicle_sim.plant.los import formation_point
 from vehicle_sim.plant.model import DO_PAN, MIC2004, ActuatorLimits, sway_zero_rad_s
 from vehicle_sim.plant.paths import PathEnd, WaypointPath
-from vehicle_sim.plant.scenario import load_scenario, parse_scenario
+from vehicle_sim.plant.scenario import ControllerKind, load_scenario, parse_scenario
 from vehicle_sim.runs.inprocess import run
 
 DT = 0.01
@@ -127,6 +128,30 @@ def test_s7_keeps_paper_line_below_0_3_rad_s_at_the_same_error():
     for a, b in zip(iso, s7, strict=True):
         assert b.converged
         assert b.steady_pos_err_rms_m == pytest.approx(a.steady_pos_err_rms_m, abs=0.005)
+
+
+def test_s8_removes_the_chained_followers_kinetic_lag():
+    """robust-chain3 with the observer law: with (S8) the chained followers hold ≤ 0.12 m
+    (0.102 m measured; their mean error, the along-track lag, is then below 0.04 m); with their
+    observer on the measured u they hold 0.145 m, 0.10 m of it the lag u_e/(c k_s)."""
+    scenario = load_scenario("robust-chain3").with_controller(ControllerKind.NN_DSC_OBSERVER)
+
+    def chained(gains):
+        rec = run(scenario, gains, 100.0, DT)
+        steady = rec.t_s >= 60.0
+        out = []
+        for f in (1, 2):  # F2, F3: their leaders are followers
+            leader = rec.states[steady, rec.leader_rows[f], :2]
+            n = len(leader)
+            slot = formation_point(leader, np.full(n, rec.s_c[f, 0]), np.full(n, rec.s_c[f, 1]))
+            d = rec.states[steady, scenario.index[int(rec.follower_ids[f])], :2] - slot
+            out.append((math.sqrt(np.mean(np.sum(d**2, axis=1))), float(np.hypot(*d.mean(0)))))
+        return out
+
+    for rms, lag in chained(DEFAULT):
+        assert rms < 0.115 and lag < 0.04
+    for rms, lag in chained(DEFAULT.with_values(chain_eso_on_u_d=False)):
+        assert rms > 0.13 and lag > 0.08
 
 
 def test_hull_zero_of_the_two_hulls():
