@@ -88,6 +88,14 @@ class FormationGains:
     # deadband + ramp, 0 below the deadband): a follower of a stopped leader holds still
     # against τ_w (0: off).
     rest_k_nu_gain: float = 0.0
+    # (S7) (beyond the paper): the kinematic gain across the leader's estimated velocity −Δ̂_L
+    # (across-track) is min(1, cross_track_scale/η) times the one along it, η of (S4) (which
+    # lowers both already); 1: the isotropic k_s of (19).
+    cross_track_scale: float = 1.0
+    # (S8) (beyond the paper): a chained follower's observer (O1) writes ω of (12) with its own
+    # u_d instead of the measured u, so that Δ̂_L holds its leader's velocity and its own
+    # kinetic lag (u − u_d) together, and (S3)'s feed-forward −Δ̂_L removes both.
+    chain_eso_on_u_d: bool = False
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -111,6 +119,27 @@ class FormationGains:
             raise ConfigError("gain speed_schedule_range needs 0 < min <= max")
         if self.hidden_neurons < 1:
             raise ConfigError("gain hidden_neurons must be at least 1")
+
+    def check_step(self, dt_s: float) -> None:
+        """Refuse a control step dt_s at which the explicit Euler step of a linear term of the
+        controller's own states diverges: x' = −a·x + … needs a·dt < 2 (the leakage of (20)
+        and (42), the DSC filters (23), (30) and the command filter). A ConfigError names it."""
+        rates = {
+            "gamma_varrho*k_varrho of (20)": self.gamma_varrho * self.k_varrho,
+            "gamma_w*k_w of (42)": self.gamma_w * self.k_w,
+            "gamma_v*k_v of (42)": self.gamma_v * self.k_v,
+            "1/gamma1_s of (23)": 1.0 / self.gamma1_s,
+            "1/gamma2_s of (23)": 1.0 / self.gamma2_s,
+            "1/gamma3_s of (30)": 1.0 / self.gamma3_s,
+            "command_filter_c": self.command_filter_c,
+        }
+        for name, rate in rates.items():
+            if rate * dt_s >= 2.0:
+                raise ConfigError(
+                    f"gains: {name} = {rate:g} 1/s with dt {dt_s:g} s gives {rate * dt_s:g} >= 2, "
+                    "where the explicit Euler step of the controller diverges "
+                    f"(need {name} < {2.0 / dt_s:g} 1/s)"
+                )
 
     def for_chained(self) -> FormationGains:
         """The gains of a follower whose leader is a follower, (S3)."""
@@ -171,6 +200,8 @@ DEFAULT = replace(
     hull_zero_ref_rad_s=0.65,
     law_19_on_s_hat=True,
     rest_k_nu_gain=2.0,
+    cross_track_scale=0.93,
+    chain_eso_on_u_d=True,
 )
 
 PRESETS: dict[str, FormationGains] = {"paper": PAPER, "default": DEFAULT}

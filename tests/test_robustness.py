@@ -14,14 +14,16 @@ import numpy as np
 import pytest
 
 from autopilot.fleet import FleetControl
+from autopilot.formation_controller import _gain_table, _virtual
 from autopilot.gains import DEFAULT, PAPER
 from vehicle_sim.base.errors import ConfigError
 from vehicle_sim.output.metrics import SPIN_REV_MAX, converged, net_turn_rev
 from vehicle_sim.output.run_output import fleet_metrics
 from vehicle_sim.plant.dynamics import Dynamics
-from vehicle_sim.plant.model import DO_PAN, MIC2004, sway_zero_rad_s
+from vehicle_sim.plant.los import formation_point
+from vehicle_sim.plant.model import DO_PAN, MIC2004, ActuatorLimits, sway_zero_rad_s
 from vehicle_sim.plant.paths import PathEnd, WaypointPath
-from vehicle_sim.plant.scenario import load_scenario, parse_scenario
+from vehicle_sim.plant.scenario import ControllerKind, load_scenario, parse_scenario
 from vehicle_sim.runs.inprocess import run
 
 DT = 0.01
@@ -86,6 +88,70 @@ def test_paper_gains_spin_and_are_flagged_not_converged():
         spin = abs(m.steady_net_turn_rev - m.steady_leader_net_turn_rev) >= SPIN_REV_MAX
         assert spin or m.saturated_fraction_after_10s > 0.05
         assert m.steady_pos_err_rms_m < 1.0  # which looks like a formation
+
+
+def test_s7_scales_only_the_correction_across_the_leaders_velocity():
+    """(S7) in the kinematic step (O4): the leader's estimated velocity −Δ̂_L = 0.3 m/s along
+    the LOS; a range error (along it) gets the full k_s, a bearing error (across it) χ·k_s."""
+    s_c = np.array([2.0, 0.0])
+    leader = np.array([-0.3, 0.0])  # Δ̂_L, LOS frame
+
+    def virtual(chi: float, rho: float, lam: float):
+        g = _gain_table([DEFAULT.with_values(cross_track_scale=chi)], ActuatorLimits(), DO_PAN)
+        return _virtual(g[0], rho, lam, s_c, s_c, np.zeros(2), True, leader, 0.0)
+
+    for chi in (1.0, 0.5):
+        along = virtual(chi, 2.1, 0.0)  # 0.1 m too far: ū = 0.3 + k_s·0.1, straight on
+        assert along[6] == pytest.approx(0.0, abs=1e-12)
+        assert along[7] == pytest.approx(0.4, abs=1e-12)
+    # 0.1 m across (ρ·λ_e): ω̄ = (0.3, χ·0.1), ψ̄ = λ + atan2(χ·0.1, 0.3)
+    for chi in (1.0, 0.5):
+        across = virtual(chi, 2.0, 0.05)
+        assert across[6] == pytest.approx(0.05 + math.atan2(chi * 0.1, 0.3), abs=1e-12)
+
+
+def test_s7_acts_on_the_do_pan_hull_and_not_where_s4_lowers_k_s_more():
+    """χ_eff = min(1, χ/η): 0.93 on Do & Pan (η = 1), 1 on mic2004 (η = 0.33), 1 in `paper`."""
+    limits = ActuatorLimits()
+    assert _gain_table([DEFAULT], limits, DO_PAN)[0]["cross_scale"] == pytest.approx(0.93)
+    assert _gain_table([DEFAULT], limits, MIC2004)[0]["cross_scale"] == 1.0
+    assert _gain_table([PAPER], limits, DO_PAN)[0]["cross_scale"] == 1.0
+
+
+def test_s7_keeps_paper_line_below_0_3_rad_s_at_the_same_error():
+    """paper-line, nn-dsc: steady max |r| 0.303 rad/s with the isotropic k_s (χ = 1), 0.286
+    with (S7); the steady errors (the along-track U/k_s) move by less than 0.005 m."""
+    iso = suite_metrics("paper-line", DEFAULT.with_values(cross_track_scale=1.0))
+    s7 = suite_metrics("paper-line", DEFAULT)
+    assert max(m.steady_abs_r_max_rad_s for m in iso) > 0.3
+    assert max(m.steady_abs_r_max_rad_s for m in s7) < 0.295
+    for a, b in zip(iso, s7, strict=True):
+        assert b.converged
+        assert b.steady_pos_err_rms_m == pytest.approx(a.steady_pos_err_rms_m, abs=0.005)
+
+
+def test_s8_removes_the_chained_followers_kinetic_lag():
+    """robust-chain3 with the observer law: with (S8) the chained followers hold ≤ 0.12 m
+    (0.102 m measured; their mean error, the along-track lag, is then below 0.04 m); with their
+    observer on the measured u they hold 0.145 m, 0.10 m of it the lag u_e/(c k_s)."""
+    scenario = load_scenario("robust-chain3").with_controller(ControllerKind.NN_DSC_OBSERVER)
+
+    def chained(gains):
+        rec = run(scenario, gains, 100.0, DT)
+        steady = rec.t_s >= 60.0
+        out = []
+        for f in (1, 2):  # F2, F3: their leaders are followers
+            leader = rec.states[steady, rec.leader_rows[f], :2]
+            n = len(leader)
+            slot = formation_point(leader, np.full(n, rec.s_c[f, 0]), np.full(n, rec.s_c[f, 1]))
+            d = rec.states[steady, scenario.index[int(rec.follower_ids[f])], :2] - slot
+            out.append((math.sqrt(np.mean(np.sum(d**2, axis=1))), float(np.hypot(*d.mean(0)))))
+        return out
+
+    for rms, lag in chained(DEFAULT):
+        assert rms < 0.115 and lag < 0.04
+    for rms, lag in chained(DEFAULT.with_values(chain_eso_on_u_d=False)):
+        assert rms > 0.13 and lag > 0.08
 
 
 def test_hull_zero_of_the_two_hulls():
@@ -251,3 +317,31 @@ def test_one_fleetcontrol_per_vessel_is_the_inprocess_loop_bit_for_bit():
             tau[i] = fleet.step(x[[i]], leader, DT).tau[0]
         np.testing.assert_array_equal(tau, rec.tau[k])
         previous, x = x, dyn.rk4_step(k * DT, x, tau, DT)
+
+
+# --- gains whose explicit Euler step diverges --------------------------------------------------
+
+
+def test_check_step_refuses_a_leakage_the_euler_step_cannot_hold():
+    """x' = −a·x + … by explicit Euler diverges once a·dt ≥ 2: k_varrho = 5 with Γ_ϱ = 100 at
+    dt = 0.01 s is 5 (it gave NaN); both presets are far inside (Γ_ϱ·k_ϱ·dt = 0.5)."""
+    DEFAULT.check_step(DT)
+    PAPER.check_step(DT)
+    with pytest.raises(ConfigError) as info:
+        DEFAULT.with_values(k_varrho=5.0).check_step(DT)
+    message = str(info.value)
+    assert "gamma_varrho*k_varrho of (20) = 500" in message and "\n" not in message
+    DEFAULT.with_values(k_varrho=1.99).check_step(DT)  # 1.99 < 2: stable
+    with pytest.raises(ConfigError, match="1/gamma3_s of"):
+        DEFAULT.with_values(gamma3_s=0.004).check_step(DT)
+
+
+def test_cli_refuses_an_unstable_gain_with_one_line_and_exit_2(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-m", "vehicle_sim.runs.run_cli", "--scenario", "paper-line", "--batch",
+         "2", "--vary", "k_varrho=5", "--duration", "1", "--quiet", "--out", str(tmp_path / "o")],
+        capture_output=True, text=True, cwd=tmp_path, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("asv-run: ") and "k_varrho" in lines[0]
