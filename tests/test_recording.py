@@ -1,7 +1,9 @@
 """formation.rrd: real files written by the recorder, `asv-run` and `asv-sim`, checked
-with the rerun CLI (`rerun rrd verify | print | merge`): entity paths and archetypes,
-every vessel named, the `sim_time` timeline spanning the run, chunked columns, and a
-recording whose writer was killed (SIGKILL) repaired by `rerun rrd merge`."""
+with the rerun CLI (`rerun rrd verify | print | merge`) and read back with rerun's
+`RrdReader`: entity paths and archetypes, every vessel named, the `sim_time` timeline
+spanning the run, chunked columns, the blueprint (one; every view showing the whole run
+and something logged, the map framed on the run, hulls to scale), and a recording
+whose writer was killed (SIGKILL) repaired by `rerun rrd merge`."""
 
 from __future__ import annotations
 
@@ -18,10 +20,12 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pytest
+import rerun.chunk as rrc
 from sitl_helpers import SitlStack, free_port_block, port_plan, running
 
-from vehicle_sim.output.recording import FormationRecorder, RecorderConfig
+from vehicle_sim.output.recording import TIMELINE, FormationRecorder, RecorderConfig
 from vehicle_sim.output.viewer import listening, viewer_command
 from vehicle_sim.plant.scenario import Scenario, load_scenario
 from vehicle_sim.runs import run_cli
@@ -30,11 +34,13 @@ RERUN = shutil.which("rerun", path=str(Path(sys.executable).parent)) or "rerun"
 ENV = {**os.environ, "RERUN_ANALYTICS": "0", "PYTHONUNBUFFERED": "1"}
 LABELS = ["L5", "F1", "F2", "F3", "F4"]  # paper-line, in file order
 
-PLANT_ENTITIES = {
-    "/map/hulls": "Arrows2D",
-    "/map/trails": "Points2D",
+MAP_ENTITIES = {  # at RecorderConfig.map_rate_hz (10 Hz)
+    "/map/hulls": "LineStrips2D",
     "/map/los": "Arrows2D",
     "/map/targets": "Points2D",
+}
+PLANT_ENTITIES = MAP_ENTITIES | {
+    "/map/trails": "Points2D",
     "/series/u": "Scalars",
     "/series/r": "Scalars",
     "/series/tau_u": "Scalars",
@@ -51,6 +57,8 @@ CONTROLLER_ENTITIES = {
         ("filtered", ("rho", "lambda")),
         ("nn", ("nn_u", "nn_r")),
         ("f_true", ("nn_u", "nn_r")),
+        ("error", ("rho_err", "lambda_err")),
+        ("estimate", ("varrho_0", "varrho_1")),
     )
     for leaf in leaves
 }
@@ -135,23 +143,111 @@ def timelines(path: Path) -> dict[str, tuple[int, int, float, float]]:
 
 
 def assert_recording(
-    path: Path, entities: dict[str, str], rows: int, last_s: float, labels: list[str] = LABELS
+    path: Path, entities: dict[str, str], last_step_s: float, labels: list[str] = LABELS
 ) -> dict[str, tuple[int, int, float, float]]:
-    """Every entity present with its archetype, `rows` rows from 0 to `last_s` on
-    sim_time, every vessel named on the map and in the legends."""
+    """Every entity present with its archetype, with a row at every 1/50 s (the map's
+    at every 1/10 s) from 0 to the last step `last_step_s` on sim_time; every vessel
+    named on the map and in the legends, and nothing else labelled on the map."""
     found = archetypes(path)
     spans = timelines(path)
     for entity, archetype in entities.items():
         assert archetype in found.get(entity, set()), f"{entity}: {found.get(entity)}"
+        rate = 10 if entity in MAP_ENTITIES else 50
+        last_s = np.floor(last_step_s * rate + 1e-6) / rate
         _, n, first, last = spans[entity]
-        assert (n, first) == (rows, 0.0), f"{entity}: {spans[entity]}"
+        assert (n, first) == (round(last_s * rate) + 1, 0.0), f"{entity}: {spans[entity]}"
         assert last == pytest.approx(last_s, abs=1e-9), f"{entity}: {spans[entity]}"
-    assert static_cell(path, "/map/hulls", "Arrows2D:labels") == f"[{', '.join(labels)}]"
+    assert static_cell(path, "/map/hulls", "LineStrips2D:labels") == f"[{', '.join(labels)}]"
     assert static_cell(path, "/series/u", "SeriesLines:names") == f"[{', '.join(labels)}]"
-    followers = [label for label in labels if label.startswith("F")]
-    targets = static_cell(path, "/map/targets", "Points2D:labels")
-    assert targets == f"[{', '.join(f + '*' for f in followers)}]"
+    for entity in ("/map/targets", "/map/trails", "/map/los"):
+        assert not any("labels" in c for c in found.get(entity, ())), (entity, found[entity])
     return spans
+
+
+# --------------------------------------------------------------------------- read back
+
+
+def blueprints(path: Path) -> list[dict[str, dict[str, list]]]:
+    """Every blueprint store of the file: entity path -> component -> the column's values
+    (`rerun.chunk.RrdReader`)."""
+    reader = rrc.RrdReader(path)
+    found = []
+    for entry in reader.blueprints():
+        parts: dict[str, dict[str, list]] = {}
+        for chunk in reader.store(store=entry).stream():
+            batch = chunk.to_record_batch()
+            parts[chunk.entity_path] = {
+                name: batch.column(name) for name in batch.schema.names if ":" in name
+            }
+        found.append(parts)
+    return found
+
+
+def _boundary(union: pa.Array) -> tuple[str, int | None]:
+    """(kind, nanoseconds) of a TimeRangeBoundary cell: CursorRelative, Absolute, Infinite."""
+    kind = union.type.field(union.type_codes[0].as_py()).name
+    return kind, union[0].as_py()
+
+
+def time_series_views(blueprint: dict[str, dict[str, list]]) -> dict[str, dict[str, object]]:
+    """name -> {origin, contents (queries), start, end (of its sim_time range), legend
+    corner} of every TimeSeriesView."""
+    views = {}
+    for path, components in blueprint.items():
+        kind = components.get("ViewBlueprint:class_identifier")
+        if kind is None or kind[0].as_py() != ["TimeSeries"]:
+            continue
+        view: dict[str, object] = {
+            "origin": components["ViewBlueprint:space_origin"][0][0].as_py(),
+            "contents": blueprint[f"{path}/ViewContents"]["ViewContents:query"][0].as_py(),
+            "legend": blueprint[f"{path}/PlotLegend"]["PlotLegend:corner"][0][0].as_py(),
+        }
+        ranges = blueprint[f"{path}/VisibleTimeRanges"]["VisibleTimeRanges:ranges"]
+        one = ranges[0].values
+        assert len(one) == 1 and one.field("timeline")[0].as_py() == TIMELINE
+        window = one.field("range")
+        view["start"] = _boundary(window.field("start"))
+        view["end"] = _boundary(window.field("end"))
+        views[components["ViewBlueprint:display_name"][0][0].as_py()] = view
+    return views
+
+
+def shown_by(entity: str, query: str) -> bool:
+    """Whether a view's contents query `/a/b/**` (origin substituted) takes `entity`."""
+    base = query.removesuffix("/**")
+    return entity == base or entity.startswith(f"{base}/")
+
+
+def map_bounds(blueprint: dict[str, dict[str, list]]) -> tuple[list[float], list[float]]:
+    """(x_range, y_range) of the map's VisualBounds2D."""
+    (bounds,) = [c for p, c in blueprint.items() if p.endswith("/VisualBounds2D")]
+    cell = bounds["VisualBounds2D:range"][0][0].as_py()
+    return cell["x_range"], cell["y_range"]
+
+
+def entity_rows(path: Path, entity: str, component: str) -> list:
+    """Every temporal row's value of `component` on `entity`, in time order."""
+    reader = rrc.RrdReader(path)
+    rows = []
+    for chunk in reader.store().stream():
+        if chunk.entity_path != entity or chunk.is_static:
+            continue
+        batch = chunk.to_record_batch()
+        times = batch.column(TIMELINE).cast(pa.int64()).to_pylist()
+        rows += zip(times, batch.column(component).to_pylist(), strict=True)
+    return [value for _, value in sorted(rows, key=lambda r: r[0])]
+
+
+def recording_names(path: Path) -> list[str]:
+    """Every recording name the file's recording store holds (its properties)."""
+    reader = rrc.RrdReader(path)
+    names = []
+    for chunk in reader.store().stream():
+        batch = chunk.to_record_batch()
+        for column in batch.schema.names:
+            if column.endswith(":name") and "properties" in chunk.entity_path:
+                names += [n for cell in batch.column(column).to_pylist() for n in cell]
+    return names
 
 
 def straight_run(scenario: Scenario, steps: int, dt_s: float = 0.01) -> tuple[np.ndarray, ...]:
@@ -173,10 +269,19 @@ def test_asv_run_writes_formation_rrd(tmp_path: Path) -> None:
     assert run_cli.main([*argv, "--quiet"]) == 0
     path = out / "formation.rrd"
     assert verified(path)
-    # 0 .. 5 s at 50 Hz: 251 rows, everything in one chunk per entity
-    spans = assert_recording(path, PLANT_ENTITIES | CONTROLLER_ENTITIES, 251, 5.0)
+    # 0 .. 5 s at 50 Hz: 251 rows (the map's 51), everything in one chunk per entity
+    spans = assert_recording(path, PLANT_ENTITIES | CONTROLLER_ENTITIES, 5.0)
     assert {n for n, *_ in spans.values()} == {1}
     assert path.stat().st_size < 2e6
+    # one blueprint, one name; every view shows something that was logged
+    (blueprint,) = blueprints(path)
+    assert recording_names(path) == ["paper-line"]
+    logged = set(spans)
+    for name, view in time_series_views(blueprint).items():
+        queries = [q.replace("$origin", str(view["origin"])) for q in view["contents"]]
+        shown = {e for e in logged for q in queries if shown_by(e, q)}
+        assert shown, f"view {name!r} ({queries}) shows nothing of {sorted(logged)}"
+    assert len(time_series_views(blueprint)) == 14
 
 
 def test_asv_run_no_rrd(tmp_path: Path) -> None:
@@ -185,6 +290,82 @@ def test_asv_run_no_rrd(tmp_path: Path) -> None:
     assert run_cli.main([*argv, "--quiet", "--no-rrd"]) == 0
     assert (out / "metrics.json").exists()
     assert not (out / "formation.rrd").exists()
+
+
+def series_names(path: Path) -> dict[str, list[str]]:
+    """Entity -> the legend names of its series (static SeriesLines:names)."""
+    found = {}
+    for chunk in rrc.RrdReader(path).store().stream():
+        batch = chunk.to_record_batch()
+        if chunk.is_static and "SeriesLines:names" in batch.schema.names:
+            found[chunk.entity_path] = batch.column("SeriesLines:names")[0].as_py()
+    return found
+
+
+def test_blueprint_whole_run_legends_and_map_frame(tmp_path: Path) -> None:
+    """One blueprint: every plot shows the whole run on sim_time (start 0, end open; the
+    NN plots from 5 s, after the start-up transient), at most 8 series and a legend in a
+    corner; the map is framed on everything the run drew, with a margin and an aspect no
+    thinner than 0.6; the hulls are drawn to scale, L × B, about their centre."""
+    scenario = load_scenario("paper-line")
+    t, states, tau = straight_run(scenario, 2001)  # 20 s north at 0.3 m/s
+    states[:, :, 2] = np.radians(30.0)  # every hull heading 30° east of north
+    path = tmp_path / "formation.rrd"
+    config = RecorderConfig()
+    with FormationRecorder(path, scenario, "blueprint", config=config) as recorder:
+        for a in range(0, len(t), 500):
+            recorder.log_plant(t[a : a + 500], states[a : a + 500], tau[a : a + 500])
+        f = len(scenario.followers)
+        recorder.log_followers(
+            t, *np.zeros((4, len(t), f, 2)), s_e=np.zeros((len(t), f, 2)), varrho_hat=None
+        )
+    (blueprint,) = blueprints(path)
+    assert recording_names(path) == ["paper-line"]
+    names = series_names(path)
+    views = time_series_views(blueprint)
+    assert len(views) == 14, sorted(views)
+    for name, view in views.items():
+        nn = view["origin"] in ("/series/nn_u", "/series/nn_r")
+        assert view["start"] == ("Absolute", 5_000_000_000 if nn else 0), name
+        assert view["end"] == ("Infinite", None), name
+        assert view["legend"] == 2, name  # Corner2D.RightTop
+        queries = [q.replace("$origin", str(view["origin"])) for q in view["contents"]]
+        series = [n for e, ns in names.items() for q in queries if shown_by(e, q) for n in ns]
+        assert len(series) <= 8, (name, series)
+    # the map: framed on every position, 2 hull lengths (or 10 %) beyond, aspect ≥ 0.6
+    (x_lo, x_hi), (y_lo, y_hi) = map_bounds(blueprint)
+    east, minus_north = states[:, :, 1], -states[:, :, 0]
+    margin = 2 * config.hull_length_m
+    assert x_lo <= east.min() - margin and x_hi >= east.max() + margin
+    assert y_lo <= minus_north.min() - margin and y_hi >= minus_north.max() + margin
+    width, height = x_hi - x_lo, y_hi - y_lo
+    assert min(width, height) / max(width, height) >= 0.6 - 1e-6
+    longest = max(east.max() - east.min(), minus_north.max() - minus_north.min())
+    assert max(width, height) == pytest.approx(longest + 2 * max(margin, 0.1 * longest), abs=1e-3)
+    # hulls: one closed outline per vessel, L long and B wide, centred on the vessel
+    hulls = entity_rows(path, "/map/hulls", "LineStrips2D:strips")
+    assert len(hulls) == 201  # 0 .. 20 s at 10 Hz
+    first = [np.array(strip) for strip in hulls[0]]
+    assert len(first) == len(scenario.vessels)
+    heading = np.array([np.sin(np.radians(30.0)), -np.cos(np.radians(30.0))])  # map (x, y)
+    for strip, (north, east_m) in zip(first, scenario.initial_states()[:, :2], strict=True):
+        assert np.allclose(strip[0], strip[-1])  # closed
+        along = (strip - (east_m, -north)) @ heading
+        across = (strip - (east_m, -north)) @ np.array([-heading[1], heading[0]])
+        assert along.max() - along.min() == pytest.approx(config.hull_length_m, abs=1e-5)
+        assert across.max() - across.min() == pytest.approx(config.hull_beam_m, abs=1e-5)
+        assert (along.max() + along.min()) / 2 == pytest.approx(0.0, abs=1e-5)
+
+
+def test_a_secondary_part_writes_no_blueprint_and_no_name(tmp_path: Path) -> None:
+    """A part merged into another's recording (the SITL ground station's): data only."""
+    scenario = load_scenario("paper-line")
+    path = tmp_path / "part.rrd"
+    with FormationRecorder(path, scenario, "part", primary=False) as recorder:
+        recorder.log_follower(1, np.array([0.0, 0.1]), s_e=np.zeros((2, 2)))
+    assert blueprints(path) == []
+    assert recording_names(path) == []
+    assert "/series/rho_err/error/1" in timelines(path)
 
 
 def test_chunks_and_per_follower_telemetry(tmp_path: Path) -> None:
@@ -205,7 +386,7 @@ def test_chunks_and_per_follower_telemetry(tmp_path: Path) -> None:
         with pytest.raises(ValueError, match="log_plant"):
             recorder.log_plant(t[:3], states[:2], tau[:3])
     assert verified(path)
-    spans = assert_recording(path, PLANT_ENTITIES, 150, 2.98)  # 0 .. 2.99 s at 50 Hz
+    spans = assert_recording(path, PLANT_ENTITIES, 2.99)  # 0 .. 2.98 s at 50 Hz
     for entity in PLANT_ENTITIES:
         assert spans[entity][0] == 3, f"{entity}: one chunk per call, {spans[entity]}"
     for entity in ("/series/rho/filtered/1", "/series/lambda/filtered/1"):
@@ -246,7 +427,7 @@ def test_killed_writer_is_repaired_by_merge(tmp_path: Path) -> None:
     merge = rrd("merge", "--continue-on-error", raw, "-o", fixed)
     assert merge.returncode == 0, merge.stderr[-2000:]
     assert verified(fixed)
-    assert_recording(fixed, PLANT_ENTITIES, 150, 2.98)  # everything up to the cut
+    assert_recording(fixed, PLANT_ENTITIES, 2.99)  # everything up to the cut
 
 
 @pytest.mark.e2e
@@ -262,8 +443,7 @@ def test_sim_sigterm_closes_recording(sitl_stack: SitlStack) -> None:
     path = sitl_stack.out / "formation.rrd"
     assert verified(path)
     steps = json.loads((sitl_stack.out / "sim_status.json").read_text())["steps"]
-    last = np.floor((steps - 1) * 0.01 * 50 + 1e-6) / 50
-    assert_recording(path, PLANT_ENTITIES, round(last * 50) + 1, last)
+    assert_recording(path, PLANT_ENTITIES, (steps - 1) * 0.01)
 
 
 @contextlib.contextmanager
@@ -319,4 +499,4 @@ def test_a_viewer_that_goes_away_leaves_the_file_complete(tmp_path: Path) -> Non
     recorder.log_plant(t[100:], states[100:], tau[100:])  # the viewer is gone
     recorder.close()
     assert verified(path)
-    assert_recording(path, PLANT_ENTITIES, 100, 1.98)
+    assert_recording(path, PLANT_ENTITIES, 1.99)

@@ -15,10 +15,10 @@ ground station's recording of a SITL run, `gcs.recording`).
 
 | path | archetype | instances | what |
 |---|---|---|---|
-| `/map/hulls` | Arrows2D | vessels | the hull, stern to bow (length L, width B) at (x, y, ψ) |
+| `/map/hulls` | LineStrips2D | vessels | the hull outline to scale (L × B) at (x, y, ψ) |
 | `/map/trails` | Points2D | vessels | positions; the map shows all up to the time cursor |
 | `/map/los` | Arrows2D | followers | line of sight follower → leader: ρ, λ of (8)-(9) |
-| `/map/targets` | Points2D | followers | commanded point p_j − ρ_c[cos λ_c, sin λ_c] |
+| `/map/targets` | Points2D | followers | commanded point p_j − ρ_c[cos λ_c, sin λ_c] (no label) |
 | `/series/u`, `/series/r` | Scalars | vessels | surge speed (m/s), yaw rate (rad/s) |
 | `/series/tau_u`, `/series/tau_r` | Scalars | vessels | applied τ_u (N), τ_r (N·m) |
 | `/series/rho/true`, `/series/lambda/true` | Scalars | followers | ρ (m), λ (deg) of (8)-(9) |
@@ -32,10 +32,10 @@ ground station's recording of a SITL run, `gcs.recording`).
 | `/series/rho/command_set`, `/series/lambda/command_set` | Scalars | followers | ρ_c, λ_c set |
 | `/map/targets/<id>` | Points2D | one follower | its point for a command set |
 
-The last four come one follower at a time only (entities suffixed `/<id>`, from
-`log_follower` and `log_target`): s − s_d = [ρ − ρ_d (m), λ − λ_d (deg)], ϱ̂ (m/s), and
-a command [ρ_c, λ_c] set at run time, which the plant's `/map/targets` and
-`/series/*/command` (the scenario's) do not know of. "true" ρ, λ are computed from the
+s − s_d = [ρ − ρ_d (m), λ − λ_d (deg)], ϱ̂ (m/s). The last two come one follower at a
+time only (entities suffixed `/<id>`, from `log_follower` and `log_target`): a command
+[ρ_c, λ_c] set at run time, which the plant's `/map/targets` and `/series/*/command`
+(the scenario's) do not know of. "true" ρ, λ are computed from the
 true positions of the same step; the controller measures against its leader's position
 one step earlier (and, in `asv-run`, may add noise). Map coordinates are x = east (m),
 y = −north (m): the 2-D view's y axis points down, so north is up and the picture is
@@ -111,14 +111,53 @@ _CONTROLLER = (
     ("s_c", "command_set", (("rho", "ρ"), ("lambda", "λ"))),
 )
 
-# the time-series views, in tabs of two: (tab, ((entity subtree, title), ...))
+# the time-series views, in tabs of two: (tab, ((entity subtree, kinds of series shown,
+# title), ...)): 8 series or fewer per view (4 followers), so that the legends fit
 _TABS = (
-    ("LOS ρ, λ", (("rho", "ρ (m)"), ("lambda", "λ (deg)"))),
-    ("speeds u, r", (("u", "u (m/s)"), ("r", "r (rad/s)"))),
-    ("efforts τ", (("tau_u", "τ_u (N)"), ("tau_r", "τ_r (N·m)"))),
-    ("NN vs f_i", (("nn_u", "surge: NN output, f_u"), ("nn_r", "yaw: NN output, f_r"))),
-    ("errors s − s_d", (("rho_err", "ρ − ρ_d (m)"), ("lambda_err", "λ − λ_d (deg)"))),
-    ("ϱ̂ of (20)", (("varrho_0", "ϱ̂₀, ρ channel (m/s)"), ("varrho_1", "ϱ̂₁, λ channel (m/s)"))),
+    (
+        "LOS ρ, λ",
+        (
+            ("rho", ("true", "command", "command_set"), "ρ, ρ_c (m)"),
+            ("lambda", ("true", "command", "command_set"), "λ, λ_c (deg)"),
+        ),
+    ),
+    (
+        "measured s, s_d",
+        (
+            ("rho", ("measured", "filtered"), "controller's ρ and ρ_d (m)"),
+            ("lambda", ("measured", "filtered"), "controller's λ and λ_d (deg)"),
+        ),
+    ),
+    ("speeds u, r", (("u", (), "u (m/s)"), ("r", (), "r (rad/s)"))),
+    ("efforts τ", (("tau_u", (), "τ_u (N)"), ("tau_r", (), "τ_r (N·m)"))),
+    (
+        "NN vs f_i",
+        (
+            ("nn_u", ("nn", "f_true"), "surge: NN output, f_u"),
+            ("nn_r", ("nn", "f_true"), "yaw: NN output, f_r"),
+        ),
+    ),
+    (
+        "errors s − s_d",
+        (
+            ("rho_err", ("error",), "ρ − ρ_d (m)"),
+            ("lambda_err", ("error",), "λ − λ_d (deg)"),
+        ),
+    ),
+    (
+        "ϱ̂ of (20)",
+        (
+            ("varrho_0", ("estimate",), "ϱ̂₀, ρ channel (m/s)"),
+            ("varrho_1", ("estimate",), "ϱ̂₁, λ channel (m/s)"),
+        ),
+    ),
+)
+_NN_LEAVES = ("nn_u", "nn_r")  # views that start after the start-up transient
+
+# the hull outline in the body frame, in units of (L, B) [forward, starboard]: stern
+# corners, shoulders at L/4 ahead of the centre, the bow; closed
+_HULL_OUTLINE = np.array(
+    [[-0.5, -0.5], [0.25, -0.5], [0.5, 0.0], [0.25, 0.5], [-0.5, 0.5], [-0.5, -0.5]]
 )
 
 
@@ -127,17 +166,32 @@ class RecorderConfig:
     """What a recording holds and how it is drawn."""
 
     rate_hz: float = 50.0  # decimation: the first sample of every 1/rate_hz s is kept
+    map_rate_hz: float = 10.0  # the same for hulls, LOS lines and formation points
     hull_length_m: float = 1.255  # CyberShip II, L of shared/reference/vessel_model.md
     hull_beam_m: float = 0.29  # CyberShip II's beam (drawing only)
     viewer_port: int = 9876  # --spawn: the viewer's gRPC port on 127.0.0.1
     viewer_timeout_s: float = 20.0  # --spawn: for a new viewer to listen, for the last flush
     application_id: str = "asv-formation"
+    nn_view_start_s: float = 5.0  # the NN views start here: after the start-up transient
+    map_margin: float = 0.1  # the map's margin around the run, a fraction of its size
+    map_min_aspect: float = 0.6  # the map's narrower side at least this much of the longer
 
     def __post_init__(self) -> None:
-        for name in ("rate_hz", "hull_length_m", "hull_beam_m", "viewer_timeout_s"):
+        for name in (
+            "rate_hz",
+            "map_rate_hz",
+            "hull_length_m",
+            "hull_beam_m",
+            "viewer_timeout_s",
+            "nn_view_start_s",
+            "map_margin",
+            "map_min_aspect",
+        ):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ConfigError(f"recorder {name} must be finite and > 0, got {value}")
+        if self.map_min_aspect > 1:
+            raise ConfigError(f"recorder map_min_aspect must be <= 1, got {self.map_min_aspect}")
 
 
 def _decimate(t_s: FloatArray, rate_hz: float, last_tick: int | None) -> tuple[FloatArray, int]:
@@ -172,7 +226,8 @@ class FormationRecorder(Closable):
     t_s = time_boot_ms / 1000); `log_target` draws a follower's formation point for a
     command set at run time. Several processes may record the same run under the
     same `recording_id` into their own files, merged afterwards with
-    `rerun rrd merge a.rrd b.rrd -o run.rrd`.
+    `rerun rrd merge a.rrd b.rrd -o run.rrd`; only the `primary` one writes the
+    blueprint and the recording's name (one of each in the merged file).
     """
 
     def __init__(
@@ -182,6 +237,7 @@ class FormationRecorder(Closable):
         recording_id: str,
         spawn: bool = False,
         config: RecorderConfig | None = None,
+        primary: bool = True,
     ) -> None:
         self.scenario = scenario
         self.config = config or RecorderConfig()
@@ -195,16 +251,17 @@ class FormationRecorder(Closable):
         self._last_tick: dict[tuple[int | None, str], int] = {}
         self._styled: set[str] = set()
         self._closed = False
+        self._primary = primary
+        self._extent: tuple[FloatArray, FloatArray] | None = None  # map coordinates (lo, hi)
         self.busy_s = 0.0  # wall time spent in log_plant, log_follower, flush and close
         # the file and the viewer get a stream each (same recording id): a viewer that is
         # closed or never came up costs a warning, never the file
         self._file: rr.RecordingStream | None = None
         self._viewer: rr.RecordingStream | None = None
         self._viewer_proc: subprocess.Popen[bytes] | None = None
-        blueprint = self.blueprint()
-        if path is not None:
+        if path is not None:  # its blueprint at close, framed on the whole run
             self._file = self._stream(recording_id)
-            self._file.save(path, default_blueprint=blueprint)
+            self._file.save(path)
         if spawn:
             try:
                 self._viewer_proc = ensure_viewer(
@@ -215,10 +272,13 @@ class FormationRecorder(Closable):
             else:
                 self._viewer = self._stream(recording_id)
                 url = f"rerun+http://{VIEWER_HOST}:{self.config.viewer_port}/proxy"
-                self._viewer.connect_grpc(url, default_blueprint=blueprint)
+                self._viewer.connect_grpc(
+                    url, default_blueprint=self.blueprint() if primary else None
+                )
         self._streams = [s for s in (self._file, self._viewer) if s is not None]
-        for stream in self._streams:
-            stream.send_recording_name(scenario.name)
+        if primary:
+            for stream in self._streams:
+                stream.send_recording_name(scenario.name)
 
     # ------------------------------------------------------------------ set-up
 
@@ -226,7 +286,9 @@ class FormationRecorder(Closable):
         return rr.RecordingStream(self.config.application_id, recording_id=recording_id)
 
     def blueprint(self) -> rrb.Blueprint:
-        """The map (trails up to the time cursor) beside tabs of time series, on `sim_time`."""
+        """The map (trails up to the time cursor; framed on what `log_plant` drew so far)
+        beside tabs of time series on `sim_time`, each showing the whole run (the NN views
+        from `nn_view_start_s`, after the start-up transient that would scale them)."""
         trails = rrb.VisibleTimeRanges(
             timeline=TIMELINE,
             start=rrb.TimeRangeBoundary.infinite(),
@@ -236,13 +298,28 @@ class FormationRecorder(Closable):
             name="formation (x east, y = −north: north up)",
             origin="/map",
             overrides={"/map/trails": trails},
+            visual_bounds=self._map_bounds(),
+        )
+        whole_run, after_transient = (
+            rrb.VisibleTimeRange(
+                TIMELINE,
+                start=rrb.TimeRangeBoundary.absolute(seconds=start_s),
+                end=rrb.TimeRangeBoundary.infinite(),
+            )
+            for start_s in (0.0, self.config.nn_view_start_s)
         )
         tabs = rrb.Tabs(
             *[
                 rrb.Vertical(
                     *[
-                        rrb.TimeSeriesView(origin=f"/series/{leaf}", name=title)
-                        for leaf, title in views
+                        rrb.TimeSeriesView(
+                            origin=f"/series/{leaf}",
+                            contents=[f"$origin/{kind}/**" for kind in kinds] or "$origin/**",
+                            name=title,
+                            time_ranges=after_transient if leaf in _NN_LEAVES else whole_run,
+                            plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.RightTop),
+                        )
+                        for leaf, kinds, title in views
                     ],
                     name=tab,
                 )
@@ -252,6 +329,23 @@ class FormationRecorder(Closable):
         return rrb.Blueprint(
             rrb.Horizontal(map_view, tabs, column_shares=[3, 2]),
             rrb.TimePanel(timeline=TIMELINE),
+        )
+
+    def _map_bounds(self) -> rrb.VisualBounds2D | None:
+        """The map's frame: every position logged so far (None: none yet), with a margin
+        of `map_margin` of its size (at least two hull lengths), its narrower side widened
+        to `map_min_aspect` of the longer (a straight run is a long thin strip)."""
+        if self._extent is None:
+            return None
+        lo, hi = self._extent
+        span = hi - lo
+        margin = max(self.config.map_margin * float(span.max()), 2 * self.config.hull_length_m)
+        half = span / 2 + margin
+        half = np.maximum(half, self.config.map_min_aspect * half.max())
+        centre = (lo + hi) / 2
+        return rrb.VisualBounds2D(
+            x_range=(float(centre[0] - half[0]), float(centre[0] + half[0])),
+            y_range=(float(centre[1] - half[1]), float(centre[1] + half[1])),
         )
 
     def _log_map_styles(self) -> None:
@@ -264,8 +358,8 @@ class FormationRecorder(Closable):
         for path, style in (
             (
                 "/map/hulls",
-                rr.Arrows2D.from_fields(
-                    colors=self._colors, labels=self._labels, radii=[half_beam], draw_order=30.0
+                rr.LineStrips2D.from_fields(
+                    colors=self._colors, labels=self._labels, radii=[0.02], draw_order=30.0
                 ),
             ),
             (
@@ -280,12 +374,7 @@ class FormationRecorder(Closable):
             ),
             (
                 "/map/targets",
-                rr.Points2D.from_fields(
-                    colors=f_colors,
-                    labels=[f"{self._labels[i]}*" for i in rows],
-                    radii=[half_beam],
-                    draw_order=25.0,
-                ),
+                rr.Points2D.from_fields(colors=f_colors, radii=[half_beam], draw_order=25.0),
             ),
         ):
             self._log_static(path, style)
@@ -327,21 +416,27 @@ class FormationRecorder(Closable):
         names = [f"{self._labels[i]} {symbol}{suffix}" for i in rows]
         return names, [_mix(self._colors[i], other, fraction) for i in rows]
 
-    def _hulls(self, poses: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """(origins, vectors) (M, 2) in map coordinates of hull arrows, stern to bow, for
-        poses (M, ≥3) [x, y, ψ] of the hull's centre."""
-        heading = np.stack((np.cos(poses[:, 2]), np.sin(poses[:, 2])), axis=1)
-        bow_ne = self.config.hull_length_m * heading
-        return _to_map(poses[:, :2] - bow_ne / 2), _to_map(bow_ne)
+    def _hulls(self, poses: FloatArray) -> FloatArray:
+        """(M, 6, 2) closed hull outlines in map coordinates, to scale (L × B), for poses
+        (M, ≥3) [x, y, ψ] of the hull's centre: p + R(ψ)[forward, starboard] of (1)."""
+        body = _HULL_OUTLINE * (self.config.hull_length_m, self.config.hull_beam_m)
+        cos, sin = np.cos(poses[:, 2])[:, None], np.sin(poses[:, 2])[:, None]
+        north = poses[:, 0:1] + body[:, 0] * cos - body[:, 1] * sin
+        east = poses[:, 1:2] + body[:, 0] * sin + body[:, 1] * cos
+        return _to_map(np.stack((north, east), axis=-1))
 
-    def log_plant(self, t_s: FloatArray, states: FloatArray, tau: FloatArray) -> None:
+    def log_plant(
+        self, t_s: FloatArray, states: FloatArray, tau: FloatArray, flush: bool = True
+    ) -> None:
         """Log the simulator's truth for steps t_s (K,): states (K, N, 6) [x, y, ψ, u, v, r]
         and applied tau (K, N, 2), vessels in scenario order.
 
         Hulls, trails, u, r, τ of every vessel; for every follower its LOS line and
         commanded formation point, ρ and λ of (8)-(9) from the true positions, and ρ_c,
-        λ_c. Call with consecutive chunks; each call ends with a flush, so a writer that
-        is killed keeps everything its completed calls logged.
+        λ_c; hulls, LOS lines and points at `map_rate_hz` (what the map shows at the time
+        cursor), the rest at `rate_hz`. Call with consecutive chunks; each call ends with
+        a flush (unless `flush` is False: a run logged at once), so a writer that is
+        killed keeps everything its completed calls logged.
         """
         t = np.asarray(t_s, dtype=np.float64).reshape(-1)
         states, tau = np.asarray(states), np.asarray(tau)
@@ -358,15 +453,39 @@ class FormationRecorder(Closable):
             if keep.any():
                 self._log_plant_rows(t[keep], states[keep], tau[keep])
             self._last_tick[(None, "plant")] = last
-            self._flush_file()
+            key = (None, "map")
+            keep, self._last_tick[key] = _decimate(
+                t, self.config.map_rate_hz, self._last_tick.get(key)
+            )
+            if keep.any():
+                self._log_map_rows(t[keep], states[keep])
+            if flush:
+                self._flush_file()
+
+    def _log_map_rows(self, t: FloatArray, x: FloatArray) -> None:
+        """Hull outlines, LOS lines and formation points of the rows the map decimation kept."""
+        hulls = rr.LineStrips2D.columns(strips=self._hulls(x.reshape(-1, 6)))
+        self._send("/map/hulls", t, hulls.partition(np.full(len(t), len(self._labels))))
+        if not self._follower_ids:
+            return
+        k, f = len(t), len(self._follower_ids)
+        own = x[:, self._follower_rows, :2].reshape(-1, 2)
+        leader = x[:, self._leader_rows, :2].reshape(-1, 2)
+        s_c = np.broadcast_to(self._s_c, (k, f, 2)).reshape(-1, 2)
+        target = _to_map(formation_point(leader, s_c[:, 0], s_c[:, 1]))
+        los = rr.Arrows2D.columns(origins=_to_map(own), vectors=_to_map(leader - own))
+        per_row = np.full(k, f)
+        self._send("/map/los", t, los.partition(per_row))
+        self._send("/map/targets", t, rr.Points2D.columns(positions=target).partition(per_row))
 
     def _log_plant_rows(self, t: FloatArray, x: FloatArray, tau: FloatArray) -> None:
-        """The rows of log_plant that the decimation kept."""
+        """The rows of log_plant that the decimation kept: trails and series."""
         per_row = np.full(len(t), len(self._labels))
-        origins, vectors = self._hulls(x.reshape(-1, 6))
-        hulls = rr.Arrows2D.columns(origins=origins, vectors=vectors).partition(per_row)
-        self._send("/map/hulls", t, hulls)
         trails = _to_map(x[:, :, :2].reshape(-1, 2))
+        lo, hi = trails.min(axis=0), trails.max(axis=0)
+        if self._extent is not None:
+            lo, hi = np.minimum(lo, self._extent[0]), np.maximum(hi, self._extent[1])
+        self._extent = lo, hi
         self._send("/map/trails", t, rr.Points2D.columns(positions=trails).partition(per_row))
         for leaf, values in (
             ("u", x[:, :, 3]),
@@ -379,17 +498,11 @@ class FormationRecorder(Closable):
             self._log_geometry(t, x[:, :, :2])
 
     def _log_geometry(self, t: FloatArray, ne: FloatArray) -> None:
-        """LOS lines, formation points, true ρ, λ and ρ_c, λ_c of every follower; ne (K, N, 2)."""
+        """True ρ, λ and ρ_c, λ_c of every follower; ne (K, N, 2)."""
         k, f = len(t), len(self._follower_ids)
-        per_row = np.full(k, f)
         own = ne[:, self._follower_rows].reshape(-1, 2)
         leader = ne[:, self._leader_rows].reshape(-1, 2)
         s = los_measurement(own, leader).reshape(k, f, 2)  # (8)-(10)
-        s_c = np.broadcast_to(self._s_c, (k, f, 2)).reshape(-1, 2)
-        target = _to_map(formation_point(leader, s_c[:, 0], s_c[:, 1]))
-        los = rr.Arrows2D.columns(origins=_to_map(own), vectors=_to_map(leader - own))
-        self._send("/map/los", t, los.partition(per_row))
-        self._send("/map/targets", t, rr.Points2D.columns(positions=target).partition(per_row))
         rows = self._follower_rows
         for col, (leaf, symbol, scale) in enumerate((("rho", "ρ", 1.0), ("lambda", "λ", _DEG))):
             for kind, values in (
@@ -467,7 +580,6 @@ class FormationRecorder(Closable):
                 row = self.scenario.index[vessel_id]
                 style = rr.Points2D.from_fields(
                     colors=[_mix(self._colors[row], _WHITE, _KINDS["command_set"][2])],
-                    labels=[f"{self._labels[row]}* set"],
                     radii=[self.config.hull_beam_m / 2],
                     draw_order=25.0,
                 )
@@ -483,6 +595,8 @@ class FormationRecorder(Closable):
         s_d: FloatArray | None = None,
         nn_output: FloatArray | None = None,
         f_true: FloatArray | None = None,
+        s_e: FloatArray | None = None,
+        varrho_hat: FloatArray | None = None,
         follower_ids: Sequence[int] | None = None,
     ) -> None:
         """What `log_follower` takes, for every follower at once: arrays (K, F, 2), the
@@ -494,7 +608,14 @@ class FormationRecorder(Closable):
             raise ValueError(f"log_followers: followers {ids}, expected {self._follower_ids}")
         t = np.asarray(t_s, dtype=np.float64).reshape(-1)
         given: dict[str, FloatArray] = {}
-        for name, values in (("s", s), ("s_d", s_d), ("nn_output", nn_output), ("f_true", f_true)):
+        for name, values in (
+            ("s", s),
+            ("s_d", s_d),
+            ("nn_output", nn_output),
+            ("f_true", f_true),
+            ("s_e", s_e),
+            ("varrho_hat", varrho_hat),
+        ):
             if values is not None:
                 given[name] = np.asarray(values, dtype=np.float64)
                 if given[name].shape != (len(t), len(ids), 2):
@@ -542,9 +663,13 @@ class FormationRecorder(Closable):
         self._closed = True
         with self._busy():
             if self._file is not None:
+                if self._primary:
+                    self._file.send_blueprint(self.blueprint())
                 self._file.flush()
                 self._file.disconnect()
             if self._viewer is not None:
+                if self._primary:  # framed on the run, unless the user changed the layout
+                    self._viewer.send_blueprint(self.blueprint(), make_active=False)
                 try:
                     self._viewer.flush(timeout_sec=self.config.viewer_timeout_s)
                 except RuntimeError as exc:  # the viewer was closed, or never came up

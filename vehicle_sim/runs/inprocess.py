@@ -70,6 +70,7 @@ class RunRecord:
     nn_output: FloatArray  # (K, F, 2) Ŵᵀσ(V̂ᵀξ)
     delta_hat: FloatArray  # (K, F, 2) the observer's Δ̂ of (O2) (0 for the robust law)
     f_true: FloatArray  # (K, F, 2) the uncertain dynamics f_i of (38) from the truth
+    varrho_hat: FloatArray  # (K, F, 2) ϱ̂ of (20)
 
     def follower_position_errors(self) -> FloatArray:
         """(K, F) distance of each follower to the point (ρ_c, λ_c) from its leader's position."""
@@ -111,6 +112,7 @@ class Records:
     nn_output: FloatArray  # (K, F, 2)
     delta_hat: FloatArray  # (K, F, 2)
     nu_d_dot: FloatArray  # (K, F, 2) [u̇_d, ṙ_d], for f_i of (38)
+    varrho_hat: FloatArray  # (K, F, 2) ϱ̂ of (20)
 
     @classmethod
     def empty(cls, steps: int, vessels: int, followers: int, with_followers: bool) -> Records:
@@ -118,7 +120,7 @@ class Records:
         return cls(
             np.empty((steps, vessels, STATE_DIM)),
             np.empty((steps, vessels, 2)),
-            *(np.zeros((k, followers, 2)) for _ in range(5)),
+            *(np.zeros((k, followers, 2)) for _ in range(6)),
         )
 
 
@@ -155,7 +157,7 @@ def _advance(
     `noise` (steps, F, 2) or without rows (no noise). Returns the states to go on from."""
     gains, params, model_based, observer, follower_rows, s_c = formation
     leader_kernel_args, leader_rows = leaders
-    states, tau, s_rec, s_d_rec, nn_rec, dh_rec, nu_d_dot_rec = rec
+    states, tau, s_rec, s_d_rec, nn_rec, dh_rec, nu_d_dot_rec, varrho_rec = rec
     with_followers = s_rec.shape[0] > 0
     no_noise = np.zeros((0, 2))
     for j in range(steps):
@@ -190,6 +192,7 @@ def _advance(
             nn_rec[r] = nn_output
             dh_rec[r] = delta_hat
             nu_d_dot_rec[r] = nu_d_dot
+            varrho_rec[r] = formation_state[1]
         formation_state = (s_d, varrho_hat, psi_d, u_d, r_d, w_hat, v_hat, s_hat, delta_l_hat)
         leader_state = (a, surge_integral, heading_integral)
         previous = x
@@ -277,7 +280,16 @@ class ClosedLoop:
             noise,
             self.dynamics.params,
             self.dynamics.kernel_args(len(self.x)),
-            (rec.states, rec.tau, rec.s, rec.s_d, rec.nn_output, rec.delta_hat, rec.nu_d_dot),
+            (
+                rec.states,
+                rec.tau,
+                rec.s,
+                rec.s_d,
+                rec.nn_output,
+                rec.delta_hat,
+                rec.nu_d_dot,
+                rec.varrho_hat,
+            ),
             at,
         )
         self._state = formation_state, leader_state
@@ -336,4 +348,5 @@ def run(
         nn_output=rec.nn_output,
         delta_hat=rec.delta_hat,
         f_true=f_true,
+        varrho_hat=rec.varrho_hat,
     )

@@ -174,13 +174,15 @@ def _main(argv: list[str] | None) -> int:
 
 def log_run(recorder: FormationRecorder, record: RunRecord) -> None:
     """Everything a finished in-process run (asv-run) knows: the plant and the followers."""
-    recorder.log_plant(record.t_s, record.states, record.tau)
+    recorder.log_plant(record.t_s, record.states, record.tau, flush=False)
     recorder.log_followers(
         record.t_s,
         record.s,
         record.s_d,
         record.nn_output,
         record.f_true,
+        s_e=record.s - record.s_d,
+        varrho_hat=record.varrho_hat,
         follower_ids=record.follower_ids,
     )
 
