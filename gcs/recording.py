@@ -77,7 +77,10 @@ class TelemetryRecording(Closable):
         recording_id: str | None = None,
         flush_period_s: float = 1.0,
     ) -> None:
-        self.recorder = FormationRecorder(path, scenario, recording_id or str(uuid.uuid4()))
+        # a part of the simulator's recording: its blueprint and name are the simulator's
+        self.recorder = FormationRecorder(
+            path, scenario, recording_id or str(uuid.uuid4()), primary=False
+        )
         self.flush_period_s = flush_period_s
         followers = scenario.followers
         self._leader = {v.id: v.leader for v in followers}

@@ -23,7 +23,16 @@ from sitl_helpers import (
     sitl_command,
     terminate,
 )
-from test_recording import PLANT_ENTITIES, _seconds, archetypes, rrd, static_cell, timelines
+from test_recording import (
+    PLANT_ENTITIES,
+    _seconds,
+    archetypes,
+    blueprints,
+    recording_names,
+    rrd,
+    static_cell,
+    timelines,
+)
 
 from gcs.recording import TelemetryRecording
 from vehicle_sim.output import rerun_cli
@@ -162,7 +171,7 @@ def test_telemetry_recording(tmp_path: Path) -> None:
     bearing = math.radians(-45.0)
     assert east == pytest.approx(0.0 - 3.0 * math.sin(bearing), abs=1e-5)
     assert -minus_north == pytest.approx(leader_north - 3.0 * math.cos(bearing), abs=1e-5)
-    assert static_cell(path, "/map/targets/1", "Points2D:labels") == "[F1* set]"
+    assert "labels" not in rrd("print", "-vvv", "--entity", "/map/targets/1", path).stdout
 
 
 def test_ctrl_c_during_a_flush_loses_no_rows(tmp_path: Path) -> None:
@@ -194,12 +203,15 @@ def test_ctrl_c_during_a_flush_loses_no_rows(tmp_path: Path) -> None:
             assert spans[f"{entity}/{fid}"] == (1, 6, 0.0, 2.5), (entity, fid)
 
 
-def _plant_part(path: Path, recording_id: str, steps: int = 200) -> None:
+def _plant_part(path: Path, recording_id: str, steps: int = 200, chunk: int = 200) -> None:
+    """The simulator's part: `steps` steps logged `chunk` at a time (a chunk per entity
+    each, as a real-time simulator logs every wall second)."""
     t = np.arange(steps) * 0.01
     states = np.repeat(SCENARIO.initial_states()[None], steps, axis=0)
     tau = np.zeros((steps, len(SCENARIO.vessels), 2))
     with FormationRecorder(path, SCENARIO, recording_id) as recorder:
-        recorder.log_plant(t, states, tau)
+        for a in range(0, steps, chunk):
+            recorder.log_plant(t[a : a + chunk], states[a : a + chunk], tau[a : a + chunk])
 
 
 def _telemetry_part(path: Path, recording_id: str) -> None:
@@ -211,19 +223,26 @@ def _telemetry_part(path: Path, recording_id: str) -> None:
 
 
 def test_merge_recordings(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """Two parts under one recording id become one recording with both parts' entities;
-    the parts go. A part whose writer was killed (no footer) is merged as far as it can be
-    read and every part is kept; a merge that fails writes nothing and keeps the parts."""
+    """Two parts under one recording id become one recording with both parts' entities,
+    one blueprint (the simulator's) and one name, its chunks compacted; the parts go. A
+    part whose writer was killed (no footer) is merged as far as it can be read and every
+    part is kept; a merge that fails writes nothing and keeps the parts."""
     sim, gcs, out = tmp_path / "sim.rrd", tmp_path / "gcs.rrd", tmp_path / "formation.rrd"
-    _plant_part(sim, "merged")
+    _plant_part(sim, "merged", steps=1000, chunk=10)  # 100 chunks of every plant entity
     _telemetry_part(gcs, "merged")
+    sim_chunks = timelines(sim)
     result = merge_recordings([sim, gcs, tmp_path / "never-written.rrd"], out)
     assert result.ok, result.text
     assert not sim.exists() and not gcs.exists()
     assert verified(out)
     assert recording_stores(out) == ["merged"]
+    assert len(blueprints(out)) == 1 and recording_names(out) == ["paper-line"]
     found = archetypes(out)
     assert set(PLANT_ENTITIES) | {f"{e}/1" for e in TELEMETRY} <= set(found)
+    merged = timelines(out)
+    for entity in PLANT_ENTITIES:
+        assert sim_chunks[entity][0] == 100 and merged[entity][0] == 1, entity
+        assert merged[entity][1:] == sim_chunks[entity][1:], entity  # every row kept
 
     _plant_part(sim, "cut")
     _telemetry_part(gcs, "cut")
@@ -243,7 +262,7 @@ def test_merge_recordings(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> No
     monkeypatch.setattr(rerun_cli, "rerun_executable", lambda: str(failing))
     result = merge_recordings([sim, gcs], out)
     assert result == MergeResult(
-        False, "rerun rrd merge failed (no space left on device): sim.rrd, gcs.rrd kept"
+        False, "rerun rrd optimize failed (no space left on device): sim.rrd, gcs.rrd kept"
     )
     assert sim.exists() and gcs.exists() and not out.exists()
     nothing = merge_recordings([tmp_path / "none.rrd"], out)

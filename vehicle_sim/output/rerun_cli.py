@@ -3,7 +3,8 @@ the SITL launcher merges the recordings of its processes with it.
 
 Several processes record one run under one recording id, each into its own file with
 its own entity paths (the simulator the plant, the ground station the followers'
-telemetry); `merge_recordings` joins them with `rerun rrd merge` into one file.
+telemetry); `merge_recordings` joins them with `rerun rrd optimize` into one file, its
+chunks compacted (a real-time simulator writes a chunk per entity every wall second).
 """
 
 from __future__ import annotations
@@ -63,8 +64,9 @@ def _rrd(exe: str, args: Sequence[str], timeout_s: float) -> tuple[int, str]:
 def merge_recordings(
     parts: Sequence[Path], out: Path, timeout_s: float = MERGE_TIMEOUT_S
 ) -> MergeResult:
-    """Merge those of `parts` that exist into `out` (`rerun rrd merge --continue-on-error`,
-    written next to it, then renamed: `out` is never half written).
+    """Merge those of `parts` that exist into `out`, compacted (`rerun rrd optimize
+    --continue-on-error`: merged, with its chunks compacted; written next to it, then
+    renamed: `out` is never half written).
 
     Parts that pass `rerun rrd verify` are deleted once `out` verifies. A part that does
     not (its writer was killed: no footer) is merged as far as it can be read, and every
@@ -80,13 +82,13 @@ def merge_recordings(
     tmp = out.with_name(f"{out.stem}.merging{out.suffix}")
     names = ", ".join(p.name for p in existing)
     code, last = _rrd(
-        exe, ["merge", "--continue-on-error", *map(str, existing), "-o", str(tmp)], timeout_s
+        exe, ["optimize", "--continue-on-error", *map(str, existing), "-o", str(tmp)], timeout_s
     )
     if code == 0 and _rrd(exe, ["verify", str(tmp)], timeout_s)[0] != 0:
         code, last = 1, f"the merged file {tmp.name} does not verify"
     if code != 0:
         tmp.unlink(missing_ok=True)
-        return MergeResult(False, f"rerun rrd merge failed ({last}): {names} kept")
+        return MergeResult(False, f"rerun rrd optimize failed ({last}): {names} kept")
     tmp.replace(out)
     if broken:
         bad = ", ".join(p.name for p in broken)
