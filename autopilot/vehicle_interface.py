@@ -14,9 +14,11 @@ Rover boat to its ground stations (see `vehicle_sim.wire.modes`). What it sends:
   MISSION_CURRENT (1 Hz), GPS_RAW_INT (a 3-D fix from the simulator's truth),
   ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT (10 Hz), HOME_POSITION (the
   start position; off until asked for, as ArduPilot); for a follower
-  NAMED_VALUE_FLOAT rho_err (ρ − ρ_d, m), lam_err (λ − λ_d, rad), nn_u, nn_r (the NN
-  outputs Ŵᵀσ of (38)), varrho_0, varrho_1 (ϱ̂ of (20)) with the 10 Hz telemetry;
-  time_boot_ms is the *simulated* time of the last state;
+  NAMED_VALUE_FLOAT rho, lam (the measured s = [ρ m, λ rad] of (10)), rho_err (ρ − ρ_d,
+  m), lam_err (λ − λ_d, rad), nn_u, nn_r (the NN outputs Ŵᵀσ of (38)), varrho_0, varrho_1
+  (ϱ̂ of (20)): its period counts *simulated* time (default 0.1 s: every 10th control
+  step at dt = 0.01 s, whatever the real-time factor), the other streams' wall time;
+  time_boot_ms is the *simulated* time of the state;
 - AUTOPILOT_VERSION on request; STATUSTEXT for events; COMMAND_ACK; PARAM_VALUE;
   the mission protocol's messages (`autopilot.mission`).
 
@@ -65,6 +67,7 @@ class Telemetry:
     formation_error: FloatArray | None = None  # (2,) [ρ − ρ_d m, λ − λ_d rad]
     nn_output: FloatArray | None = None  # (2,)
     varrho_hat: FloatArray | None = None  # (2,)
+    measured: FloatArray | None = None  # (2,) the LOS measurement s = [ρ m, λ rad] of (10)
 
 
 # --- requests a ground station can make ------------------------------------------------
@@ -571,16 +574,23 @@ class VehicleInterface:
             ),
         }
         out = {k: [m] for k, m in messages.items()}
+        out[mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT] = self.named_values(t)
+        return out
+
+    def named_values(self, t: Telemetry) -> list[mavlink.MAVLink_message]:
+        """The follower's NAMED_VALUE_FLOATs of snapshot t (its finite values)."""
+        ms = t.time_usec // 1000 % 2**32
         named: list[tuple[bytes, float]] = []
+        if t.measured is not None:
+            named += [(b"rho", t.measured[0]), (b"lam", t.measured[1])]
         if t.formation_error is not None:
             named += [(b"rho_err", t.formation_error[0]), (b"lam_err", t.formation_error[1])]
         if t.nn_output is not None:
             named += [(b"nn_u", t.nn_output[0]), (b"nn_r", t.nn_output[1])]
         if t.varrho_hat is not None:
             named += [(b"varrho_0", t.varrho_hat[0]), (b"varrho_1", t.varrho_hat[1])]
-        out[mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT] = [
-            c.named_value_float_encode(ms, name, float(value))
+        return [
+            self.codec.named_value_float_encode(ms, name, float(value))
             for name, value in named
             if math.isfinite(value)
         ]
-        return out

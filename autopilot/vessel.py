@@ -79,6 +79,7 @@ LEADER_MODES = (Mode.HOLD, Mode.LEADER_PATH, Mode.GUIDED, Mode.RTL)  # what a le
 TASKED_MODES = (Mode.LEADER_PATH, Mode.GUIDED, Mode.RTL)  # modes with a leader task
 STALE_WINDOW_US = 1_000_000  # states at most this much older than the last: late, not a restart
 GROUND_SERVICE_S = 0.005  # wall s between services of the ground link, heartbeats, telemetry
+NAMED_BACKLOG = 800  # NAMED_VALUE_FLOATs queued between services at most (100 samples)
 
 
 class Link(Protocol):
@@ -128,7 +129,9 @@ class AutopilotConfig:
     leader_timeout_s: float = 2.0
     lockstep_wait_s: float = 0.2  # wall s to wait for the leader's sample of step k − 1
     heartbeat_period_s: float = 1.0
-    telemetry_period_s: float = 0.1  # ATTITUDE, positions, NAMED_VALUE_FLOAT (wall s)
+    # ATTITUDE, positions (wall s); NAMED_VALUE_FLOAT (simulated s: the controller's values
+    # at a rate per simulated second, in lockstep and real time alike)
+    telemetry_period_s: float = 0.1
     armed_at_start: bool = False
     origin: GeoOrigin = field(default_factory=GeoOrigin)
     params_per_service: int = 5  # PARAM_VALUE stream pacing: at most this many per loop
@@ -201,6 +204,10 @@ class VesselAutopilot:
         self._last_heartbeat = 0.0
         self._controller_clean = True  # the next controller step starts from a clean state
         self._param_queue: deque[tuple[int, tuple[str, int]]] = deque()
+        # the controller's NAMED_VALUE_FLOATs taken at simulated times, until the ground
+        # link is serviced (bounded: a link that is not serviced drops the oldest)
+        self._named: deque[mavlink.MAVLink_message] = deque(maxlen=NAMED_BACKLOG)
+        self._named_tick: int | None = None  # the last period of simulated time sampled
         self._gcs_heard: float | None = None  # monotonic s of the last GCS HEARTBEAT
         self._gcs_lost = False
 
@@ -554,28 +561,52 @@ class VesselAutopilot:
         now = time.monotonic()
         self._ground_failsafe(now)
         self._mission_result(self.mission.tick(now))
-        due = self.streams.due(now)
+        # NAMED_VALUE_FLOAT: sampled at simulated times by on_state, sent here
+        due = self.streams.due(now) - {mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT}
         telemetry = self._telemetry() if due else None
         for message_id in sorted(due):
             for data in self._stream(message_id, telemetry):
                 self.ground.send(data)
+        while self._named:
+            self.ground.send(self.interface.pack(self._named.popleft()))
 
-    def _telemetry(self) -> dict[int, list[mavlink.MAVLink_message]] | None:
-        """The position messages and the follower's values now (None: no state yet)."""
-        assert self.interface is not None
+    def _snapshot(self) -> Telemetry | None:
+        """The vessel and the follower's values now (None: no state yet)."""
         if self.last_state is None:
             return None
         t = Telemetry(self.last_time_usec or 0, self.last_state)
-        out = self.last_step.followers if self.last_step is not None else None
+        step = self.last_step
+        out = step.followers if step is not None else None
         state = self.fleet.formation_state
-        if out is not None and state is not None:
+        if step is not None and out is not None and state is not None:
             t = replace(
                 t,
                 formation_error=out.s_e[0],
                 nn_output=out.nn_output[0],
                 varrho_hat=state.varrho_hat[0],
+                measured=step.s[0],
             )
-        return self.interface.telemetry(t)
+        return t
+
+    def _telemetry(self) -> dict[int, list[mavlink.MAVLink_message]] | None:
+        """The position messages and the follower's values now (None: no state yet)."""
+        assert self.interface is not None
+        t = self._snapshot()
+        return None if t is None else self.interface.telemetry(t)
+
+    def _sample_named(self, time_usec: int) -> None:
+        """Queue the follower's NAMED_VALUE_FLOATs of this step if it begins a new period
+        of the stream in simulated time (a period of 0.1 s: every 10th step at 0.01 s)."""
+        period_s = self.streams.periods[mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT]
+        if self.interface is None or period_s is None or self.last_step is None:
+            return
+        tick = time_usec // max(round(period_s * 1e6), 1)
+        if tick == self._named_tick:
+            return
+        self._named_tick = tick
+        t = self._snapshot()
+        if t is not None:
+            self._named.extend(self.interface.named_values(t))
 
     # --- the control step -----------------------------------------------------------------
 
@@ -650,6 +681,8 @@ class VesselAutopilot:
             self._controller_clean = False
             self.last_step = self.fleet.step(own, leader_ne, dt)
             tau = self.last_step.tau[0]
+            if self.spec.is_follower:
+                self._sample_named(t)
             if self.tasking is not None:
                 self._progress((float(own[0, 0]), float(own[0, 1])))
         else:

@@ -8,15 +8,16 @@ its simulated time time_boot_ms / 1000 (`sim_time`, as the simulator's recording
 
 | NAMED_VALUE_FLOAT | entities | what |
 |---|---|---|
+| rho, lam | `/series/{rho,lambda}/measured/<id>` | the controller's s: ρ (m), λ (deg) |
 | rho_err, lam_err | `/series/{rho_err,lambda_err}/error/<id>` | ρ − ρ_d (m), λ − λ_d (deg) |
+| (both of the above) | `/series/{rho,lambda}/filtered/<id>` | s_d = s − (s − s_d) |
 | nn_u, nn_r | `/series/{nn_u,nn_r}/nn/<id>` | Ŵᵀσ of (39) |
 | varrho_0, varrho_1 | `/series/{varrho_0,varrho_1}/estimate/<id>` | ϱ̂ of (20) (m/s) |
 
-Each pair once both values of one time_boot_ms have come (a message each). The errors
-are logged as they are: ρ_d = ρ − (ρ − ρ_d) needs the controller's measured ρ, which
-the ground station does not have (the simulator's `/series/rho/true` is ρ from the true
-positions; the controller measures against its leader one step earlier), so s_d is not
-computed.
+Each pair once both values of one time_boot_ms have come (a message each); s_d once s
+and s − s_d of one time_boot_ms have. The vessels send them every 0.1 s of simulated
+time (`autopilot.vehicle_interface`). f_i of (38) is not recorded in SITL: it needs the
+plant's forces and the controller's ν̇_d, which no one process has.
 
 Commands set at run time (`param set <id> FORM_RANGE_M|FORM_BEAR_DEG`): the simulator's
 recording draws the scenario's ρ_c, λ_c (`/series/{rho,lambda}/command`, `/map/targets`)
@@ -25,7 +26,7 @@ from the value in force (at first the scenario's; refused sets and `param show` 
 starts, for that follower, `/series/{rho,lambda}/command_set/<id>`: the old command at
 the latest simulated time heard from it, then the command in force with each of its
 rho_err samples, so the line ramps over the telemetry period in which the change took
-effect; and `/map/targets/<id>` (label `F<id>* set`), its formation point from each
+effect; and `/map/targets/<id>` (unlabelled, as the plant's), its formation point from each
 LOCAL_POSITION_NED of its leader. Messages of vehicles that are not followers of the
 scenario are not recorded.
 """
@@ -51,6 +52,8 @@ log = logging.getLogger("asv-gcs")
 
 # NAMED_VALUE_FLOAT name -> (log_follower argument, column)
 _PAIRS: dict[str, tuple[str, int]] = {
+    "rho": ("s", 0),
+    "lam": ("s", 1),
     "rho_err": ("s_e", 0),
     "lam_err": ("s_e", 1),
     "nn_u": ("nn_output", 0),
@@ -88,6 +91,8 @@ class TelemetryRecording(Closable):
         self._command = {v.id: [v.range_m, math.degrees(v.bearing_rad)] for v in followers}
         self._set: set[int] = set()  # followers whose command was changed at run time
         self._halves: dict[tuple[int, str], tuple[int, list[float]]] = {}
+        # the latest complete s or s_e pair of each follower not yet matched by the other
+        self._complete: dict[tuple[int, str], tuple[int, np.ndarray]] = {}
         # rows not sent yet, per (follower, log_follower argument or "target"): (t_s, values)
         # ("target": [leader north, leader east, ρ_c, λ_c])
         self._rows: dict[tuple[int, str], list[tuple[float, np.ndarray]]] = {}
@@ -151,6 +156,20 @@ class TelemetryRecording(Closable):
         self._add(sysid, name, ms / 1000.0, np.array(values))
         if name == "s_e" and sysid in self._set:
             self._add(sysid, "s_c", ms / 1000.0, self._command_rad(sysid))
+        if name in ("s", "s_e"):
+            self._filtered(sysid, name, ms, np.array(values))
+
+    def _filtered(self, sysid: int, name: str, ms: int, values: np.ndarray) -> None:
+        """s_d = s − s_e (λ_d wrapped to (−π, π]) once both pairs of one time_boot_ms came."""
+        other = "s_e" if name == "s" else "s"
+        ms_other, other_values = self._complete.pop((sysid, other), (None, None))
+        if ms_other != ms or other_values is None:
+            self._complete[(sysid, name)] = (ms, values)
+            return
+        s, s_e = (values, other_values) if name == "s" else (other_values, values)
+        s_d = s - s_e
+        s_d[1] = math.remainder(s_d[1], 2 * math.pi)
+        self._add(sysid, "s_d", ms / 1000.0, s_d)
 
     def _param_value(self, sysid: int, name: str, value: float) -> None:
         col = _COMMANDS.index(name)

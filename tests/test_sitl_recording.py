@@ -47,6 +47,8 @@ RERUN_ENV = {**ENV, "RERUN_ANALYTICS": "0"}
 TELEMETRY = {  # what the ground station records of every follower
     f"/series/{leaf}/{kind}": "Scalars"
     for kind, leaves in (
+        ("measured", ("rho", "lambda")),
+        ("filtered", ("rho", "lambda")),
         ("error", ("rho_err", "lambda_err")),
         ("nn", ("nn_u", "nn_r")),
         ("estimate", ("varrho_0", "varrho_1")),
@@ -119,7 +121,8 @@ class Vehicle:
 
 
 def _telemetry(follower: Vehicle, ms: int, k: float) -> list[mavlink.MAVLink_message]:
-    values = {"rho_err": 0.1 * k, "lam_err": -0.01 * k, "nn_u": 1.0 + k, "nn_r": 0.5 - k}
+    values = {"rho": 2.0 + 0.1 * k, "lam": -0.5 + 0.01 * k}
+    values |= {"rho_err": 0.1 * k, "lam_err": -0.01 * k, "nn_u": 1.0 + k, "nn_r": 0.5 - k}
     values |= {"varrho_0": 0.2 + k, "varrho_1": 0.3 + k}
     return [follower.named(ms, name, v) for name, v in values.items()]
 
@@ -155,6 +158,12 @@ def test_telemetry_recording(tmp_path: Path) -> None:
     assert not [e for e in found if e.startswith("/map/") and e != "/map/targets/1"], found
     assert scalars(path, "/series/lambda_err/error/1")[3] == (1.5, pytest.approx(-1.718873))
     assert scalars(path, "/series/nn_r/nn/2")[4] == (2.0, pytest.approx(-3.5))
+    assert scalars(path, "/series/rho/measured/1")[3] == (1.5, pytest.approx(2.3))
+    # s_d = s − s_e: ρ_d = 2.0 m, λ_d = −0.5 + 0.02·k rad
+    assert [v for _, v in scalars(path, "/series/rho/filtered/2")] == pytest.approx([2.0] * 10)
+    lam_d = scalars(path, "/series/lambda/filtered/1")[5]
+    assert lam_d == (2.5, pytest.approx(math.degrees(-0.5 + 0.1), abs=1e-4))
+    assert static_cell(path, "/series/rho/filtered/1", "SeriesLines:names") == "[F1 ρ_d]"
     assert static_cell(path, "/series/rho_err/error/1", "SeriesLines:names") == "[F1 ρ − ρ_d]"
     assert static_cell(path, "/series/varrho_1/estimate/2", "SeriesLines:names") == "[F2 ϱ̂₁]"
 
@@ -196,7 +205,7 @@ def test_ctrl_c_during_a_flush_loses_no_rows(tmp_path: Path) -> None:
         recording.recorder.log_follower = interrupted  # type: ignore[method-assign]
         with pytest.raises(KeyboardInterrupt):
             recording.flush()
-        assert len(calls) == 6  # 2 followers × (s_e, nn_output, varrho_hat), then the signal
+        assert len(calls) == 10  # 2 followers × (s, s_e, s_d, nn_output, varrho_hat), then it
     spans = timelines(path)
     for fid in (1, 2):
         for entity in TELEMETRY:
@@ -300,7 +309,17 @@ def test_sitl_run_merges_both_recordings(tmp_path: Path) -> None:
         assert result.returncode == 0, result.stderr[-3000:]
     assert "recording: formation.rrd: merged from sim.rrd, gcs.rrd" in result.stdout
     _assert_merged_run(out, "sitl-8s", 8.0)
-    assert (out / "formation.rrd").stat().st_size < 2e6
+    path = out / "formation.rrd"
+    assert path.stat().st_size < 2e6
+    assert len(blueprints(path)) == 1 and recording_names(path) == ["paper-line"]
+    # the controllers' values every 0.1 s of simulated time (81 rows in 0 .. 8 s), at a
+    # real-time factor of several (they used to come every 0.1 s of wall time), in one
+    # chunk per entity
+    spans = timelines(path)
+    for fid in FOLLOWERS:
+        for entity in TELEMETRY:
+            chunks, rows, _, _ = spans[f"{entity}/{fid}"]
+            assert chunks == 1 and rows >= 0.9 * 81, (entity, fid, spans[f"{entity}/{fid}"])
 
 
 @pytest.mark.e2e
