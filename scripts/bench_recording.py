@@ -16,7 +16,12 @@ Side by side in one run, `paper-line` (5 vessels, 100 s at dt 0.01 s):
   is rerun) in a fresh process, paid by every asv-run and asv-sim, --no-rrd or not;
 - the SITL stack (`asv-sitl`, lockstep): the simulator's wall time inside the recorder
   (every log_plant call ends with a flush, so rerun's encoding and writing happen
-  inside it and the lockstep waits for them), against its wall time.
+  inside it and the lockstep waits for them), against its wall time;
+- a real-time SITL recording, as its two writers leave it (the simulator's plant in a
+  chunk per entity per 1 s, the ground station's telemetry at 10 Hz of simulated time
+  sent every 1 s) merged as it is (`rerun rrd merge`) and as `asv-sitl` merges it
+  (`merge_recordings`: `rerun rrd optimize`), side by side: MB per simulated minute and
+  chunks; the compacted size must stay within `MB_PER_MINUTE_BOUND` (exit code 1 if not).
 """
 
 from __future__ import annotations
@@ -34,13 +39,15 @@ import numpy as np
 
 from autopilot.gains import gains_by_name
 from vehicle_sim.output.recording import FormationRecorder
-from vehicle_sim.output.rerun_cli import RRD_NAME
+from vehicle_sim.output.rerun_cli import RRD_NAME, merge_recordings, rerun_executable
 from vehicle_sim.plant.scenario import Scenario, load_scenario
 from vehicle_sim.runs.inprocess import RunRecord, run
 from vehicle_sim.runs.run_cli import log_run
 
 SCENARIO = "paper-line"
 DT_S = 0.01
+MB_PER_MINUTE_BOUND = 4.0  # the compacted SITL formation.rrd, 5 vessels
+TELEMETRY_PERIOD_S = 0.1  # the followers' NAMED_VALUE_FLOATs, simulated time
 
 
 def record_whole(scenario: Scenario, record: RunRecord, path: Path) -> float:
@@ -51,11 +58,13 @@ def record_whole(scenario: Scenario, record: RunRecord, path: Path) -> float:
     return time.perf_counter() - start
 
 
-def record_chunked(scenario: Scenario, record: RunRecord, path: Path) -> float:
+def record_chunked(
+    scenario: Scenario, record: RunRecord, path: Path, recording_id: str | None = None
+) -> float:
     """The SITL simulator's recording: log_plant every 1 s of simulated time."""
     every = round(1.0 / DT_S)
     start = time.perf_counter()
-    with FormationRecorder(path, scenario, str(uuid.uuid4())) as recorder:
+    with FormationRecorder(path, scenario, recording_id or str(uuid.uuid4())) as recorder:
         for a in range(0, len(record.t_s), every):
             b = a + every
             recorder.log_plant(record.t_s[a:b], record.states[a:b], record.tau[a:b])
@@ -101,6 +110,54 @@ def _asv_run(duration_s: float, out: Path, *extra: str) -> float:
     start = time.perf_counter()
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, timeout=600)
     return time.perf_counter() - start
+
+
+def _chunks(path: Path) -> int:
+    """The file's chunk count (`rerun rrd stats`: num_chunks)."""
+    exe = rerun_executable()
+    assert exe is not None, "no rerun CLI"
+    out = subprocess.run(
+        [exe, "rrd", "stats", str(path)], capture_output=True, text=True, check=True, timeout=300
+    )
+    line = out.stdout.split("num_chunks = ", 1)[1].splitlines()[0]
+    return int(line.replace(" ", ""))  # "5 378": thousands apart
+
+
+def bench_compaction(duration_s: float, tmp: Path) -> dict[str, float]:
+    """A real-time SITL run's two parts, merged without and with compaction."""
+    scenario = load_scenario(SCENARIO)
+    record = run(scenario, gains_by_name("default"), duration_s, DT_S)
+    sim, gcs, rid = tmp / "rt-sim.rrd", tmp / "rt-gcs.rrd", str(uuid.uuid4())
+    record_chunked(scenario, record, sim, rid)
+    every, per_s = round(TELEMETRY_PERIOD_S / DT_S), round(1.0 / DT_S)
+    e = record.s - record.s_d
+    with FormationRecorder(gcs, scenario, rid, primary=False) as recorder:
+        for a in range(0, len(record.t_s), per_s):  # the ground station's 1-s flushes
+            rows = slice(a, a + per_s, every)
+            for j, fid in enumerate(record.follower_ids):
+                recorder.log_follower(
+                    int(fid),
+                    record.t_s[rows],
+                    s=record.s[rows, j],
+                    s_d=record.s_d[rows, j],
+                    nn_output=record.nn_output[rows, j],
+                    s_e=e[rows, j],
+                    varrho_hat=record.varrho_hat[rows, j],
+                )
+            recorder.flush()
+    exe = rerun_executable()
+    assert exe is not None, "no rerun CLI"
+    plain, compacted = tmp / "rt-merged.rrd", tmp / "rt-compacted.rrd"
+    subprocess.run([exe, "rrd", "merge", str(sim), str(gcs), "-o", str(plain)], check=True)
+    result = merge_recordings([sim, gcs], compacted)  # asv-sitl's: the parts go
+    assert result.ok, result.text
+    minutes = duration_s / 60
+    return {
+        "realtime_merged_mb_per_min": plain.stat().st_size / 1e6 / minutes,
+        "realtime_merged_chunks": _chunks(plain),
+        "realtime_compacted_mb_per_min": compacted.stat().st_size / 1e6 / minutes,
+        "realtime_compacted_chunks": _chunks(compacted),
+    }
 
 
 def bench_asv_run(duration_s: float, repeats: int, tmp: Path) -> dict[str, float]:
@@ -161,6 +218,8 @@ def main() -> int:
         results.update(bench_in_process(args.duration, args.repeats, tmp))
         print("asv-run, with and without --no-rrd ...", file=sys.stderr)
         results.update(bench_asv_run(args.duration, max(1, args.repeats // 2 + 1), tmp))
+        print("a real-time SITL recording, merged and compacted ...", file=sys.stderr)
+        results.update(bench_compaction(args.duration, tmp))
         if args.sitl_duration > 0:
             print(f"SITL lockstep, {args.sitl_duration:g} s ...", file=sys.stderr)
             results.update(bench_sitl(args.sitl_duration, args.port_base, tmp))
@@ -182,6 +241,14 @@ def main() -> int:
         ("  recording overhead (%)", f"{r['asv_run_overhead_pct']:.1f}"),
         ("  formation.rrd (MB)", f"{r['asv_run_rrd_mb']:.1f}"),
         ("import vehicle_sim.output.recording (s)", f"{r['recording_import_s']:.2f}"),
+        (
+            "real-time SITL .rrd merged: MB/min, chunks",
+            f"{r['realtime_merged_mb_per_min']:.2f}, {r['realtime_merged_chunks']}",
+        ),
+        (
+            "  compacted (asv-sitl): MB/min, chunks",
+            f"{r['realtime_compacted_mb_per_min']:.2f}, {r['realtime_compacted_chunks']}",
+        ),
     ]
     if "sitl_wall_s" in r:
         rows += [
@@ -199,6 +266,13 @@ def main() -> int:
     for label, value in rows:
         print(f"{label:42s} {value}")
     print(f"-> {args.out}")
+    if r["realtime_compacted_mb_per_min"] > MB_PER_MINUTE_BOUND:
+        print(
+            f"compacted SITL recording {r['realtime_compacted_mb_per_min']:.2f} MB per "
+            f"simulated minute: over the bound of {MB_PER_MINUTE_BOUND:g}",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 

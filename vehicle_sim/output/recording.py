@@ -3,8 +3,9 @@
 The only module of the project that imports rerun. A `FormationRecorder` sends
 columns (`send_columns`: one call per entity per chunk of steps, never one per
 step) on the simulated-time timeline `sim_time`, decimated to `RecorderConfig.rate_hz`
-(50 Hz: every second step at dt = 0.01 s), and a blueprint that lays the views out:
-the formation map on the left, time series by quantity on the right.
+(50 Hz: every second step at dt = 0.01 s; the map's geometry at 10 Hz), and, when it
+closes, a blueprint that lays the views out: the formation map on the left, framed on
+everything the run drew, time series by quantity on the right, each over the whole run.
 
 Every entity holds one quantity, with one instance per vessel (scenario order) or
 per follower, named in the legend and labelled on the map: few entities, so few
