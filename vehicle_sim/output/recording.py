@@ -210,6 +210,11 @@ def _to_map(ne: FloatArray) -> FloatArray:
     return np.stack((ne[..., 1], -ne[..., 0]), axis=-1).astype(np.float32)
 
 
+def _given(**values: FloatArray | None) -> dict[str, FloatArray]:
+    """The controller quantities given (not None), as float64 arrays, by argument name."""
+    return {name: np.asarray(v, dtype=np.float64) for name, v in values.items() if v is not None}
+
+
 def _mix(color: Rgb, other: Rgb, fraction: float) -> Rgb:
     r, g, b = (round((1 - fraction) * c + fraction * o) for c, o in zip(color, other, strict=True))
     return (r, g, b)
@@ -537,22 +542,16 @@ class FormationRecorder(Closable):
         if vessel_id not in self._follower_ids:
             raise ValueError(f"log_follower: vessel {vessel_id} is not a follower")
         t = np.asarray(t_s, dtype=np.float64).reshape(-1)
-        given: dict[str, FloatArray] = {}
-        for name, values in (
-            ("s", s),
-            ("s_d", s_d),
-            ("nn_output", nn_output),
-            ("f_true", f_true),
-            ("s_e", s_e),
-            ("varrho_hat", varrho_hat),
-            ("s_c", s_c),
-        ):
-            if values is not None:
-                given[name] = np.asarray(values, dtype=np.float64).reshape(-1, 1, 2)
-                if len(given[name]) != len(t):
-                    raise ValueError(
-                        f"log_follower: {name} has {len(given[name])} rows for {len(t)} times"
-                    )
+        given = {
+            name: values.reshape(-1, 1, 2)
+            for name, values in _given(
+                s=s, s_d=s_d, nn_output=nn_output, f_true=f_true, s_e=s_e,
+                varrho_hat=varrho_hat, s_c=s_c,
+            ).items()
+        }  # fmt: skip
+        for name, values in given.items():
+            if len(values) != len(t):
+                raise ValueError(f"log_follower: {name} has {len(values)} rows for {len(t)} times")
         self._log_controller(vessel_id, [vessel_id], t, given)
 
     def log_target(
@@ -608,22 +607,14 @@ class FormationRecorder(Closable):
         if sorted(ids) != sorted(self._follower_ids):
             raise ValueError(f"log_followers: followers {ids}, expected {self._follower_ids}")
         t = np.asarray(t_s, dtype=np.float64).reshape(-1)
-        given: dict[str, FloatArray] = {}
-        for name, values in (
-            ("s", s),
-            ("s_d", s_d),
-            ("nn_output", nn_output),
-            ("f_true", f_true),
-            ("s_e", s_e),
-            ("varrho_hat", varrho_hat),
-        ):
-            if values is not None:
-                given[name] = np.asarray(values, dtype=np.float64)
-                if given[name].shape != (len(t), len(ids), 2):
-                    raise ValueError(
-                        f"log_followers: {name} {given[name].shape}, "
-                        f"expected ({len(t)}, {len(ids)}, 2)"
-                    )
+        given = _given(
+            s=s, s_d=s_d, nn_output=nn_output, f_true=f_true, s_e=s_e, varrho_hat=varrho_hat
+        )
+        for name, values in given.items():
+            if values.shape != (len(t), len(ids), 2):
+                raise ValueError(
+                    f"log_followers: {name} {values.shape}, expected ({len(t)}, {len(ids)}, 2)"
+                )
         self._log_controller(None, ids, t, given)
 
     def _log_controller(
