@@ -120,7 +120,7 @@ def _chunks(path: Path) -> int:
         [exe, "rrd", "stats", str(path)], capture_output=True, text=True, check=True, timeout=300
     )
     line = out.stdout.split("num_chunks = ", 1)[1].splitlines()[0]
-    return int(line.replace(" ", ""))  # "5 378": thousands apart
+    return int("".join(c for c in line if c.isdigit()))  # "5 378": thousands set apart
 
 
 def bench_compaction(duration_s: float, tmp: Path) -> dict[str, float]:

@@ -36,11 +36,11 @@ LABELS = ["L5", "F1", "F2", "F3", "F4"]  # paper-line, in file order
 
 MAP_ENTITIES = {  # at RecorderConfig.map_rate_hz (10 Hz)
     "/map/hulls": "LineStrips2D",
+    "/map/trails": "Points2D",
     "/map/los": "Arrows2D",
     "/map/targets": "Points2D",
 }
 PLANT_ENTITIES = MAP_ENTITIES | {
-    "/map/trails": "Points2D",
     "/series/u": "Scalars",
     "/series/r": "Scalars",
     "/series/tau_u": "Scalars",
@@ -190,8 +190,9 @@ def _boundary(union: pa.Array) -> tuple[str, int | None]:
 
 
 def time_series_views(blueprint: dict[str, dict[str, list]]) -> dict[str, dict[str, object]]:
-    """name -> {origin, contents (queries), start, end (of its sim_time range), legend
-    corner} of every TimeSeriesView."""
+    """name -> {origin, contents (queries), legend corner, x axis (link, start, end of its
+    view range), data (start, end of its sim_time range; None: the whole timeline)} of
+    every TimeSeriesView."""
     views = {}
     for path, components in blueprint.items():
         kind = components.get("ViewBlueprint:class_identifier")
@@ -202,12 +203,17 @@ def time_series_views(blueprint: dict[str, dict[str, list]]) -> dict[str, dict[s
             "contents": blueprint[f"{path}/ViewContents"]["ViewContents:query"][0].as_py(),
             "legend": blueprint[f"{path}/PlotLegend"]["PlotLegend:corner"][0][0].as_py(),
         }
-        ranges = blueprint[f"{path}/VisibleTimeRanges"]["VisibleTimeRanges:ranges"]
-        one = ranges[0].values
-        assert len(one) == 1 and one.field("timeline")[0].as_py() == TIMELINE
-        window = one.field("range")
-        view["start"] = _boundary(window.field("start"))
-        view["end"] = _boundary(window.field("end"))
+        axis = blueprint[f"{path}/TimeAxis"]
+        x_range = axis["TimeAxis:view_range"][0].values
+        link = axis["TimeAxis:link"][0][0].as_py()
+        view["x_axis"] = (link, _boundary(x_range.field("start")), _boundary(x_range.field("end")))
+        view["data"] = None
+        if f"{path}/VisibleTimeRanges" in blueprint:
+            ranges = blueprint[f"{path}/VisibleTimeRanges"]["VisibleTimeRanges:ranges"]
+            one = ranges[0].values
+            assert len(one) == 1 and one.field("timeline")[0].as_py() == TIMELINE
+            window = one.field("range")
+            view["data"] = (_boundary(window.field("start")), _boundary(window.field("end")))
         views[components["ViewBlueprint:display_name"][0][0].as_py()] = view
     return views
 
@@ -303,10 +309,11 @@ def series_names(path: Path) -> dict[str, list[str]]:
 
 
 def test_blueprint_whole_run_legends_and_map_frame(tmp_path: Path) -> None:
-    """One blueprint: every plot shows the whole run on sim_time (start 0, end open; the
-    NN plots from 5 s, after the start-up transient), at most 8 series and a legend in a
-    corner; the map is framed on everything the run drew, with a margin and an aspect no
-    thinner than 0.6; the hulls are drawn to scale, L × B, about their centre."""
+    """One blueprint: every plot's time axis shows the whole run (from 0, end open, not
+    linked to a global range), the NN plots scaled to their data from 5 s (after the
+    start-up transient), at most 8 series and a legend in a corner; the map is framed on
+    everything the run drew, with a margin and an aspect no thinner than 0.6; the hulls
+    are drawn to scale, L × B, about their centre."""
     scenario = load_scenario("paper-line")
     t, states, tau = straight_run(scenario, 2001)  # 20 s north at 0.3 m/s
     states[:, :, 2] = np.radians(30.0)  # every hull heading 30° east of north
@@ -326,8 +333,9 @@ def test_blueprint_whole_run_legends_and_map_frame(tmp_path: Path) -> None:
     assert len(views) == 14, sorted(views)
     for name, view in views.items():
         nn = view["origin"] in ("/series/nn_u", "/series/nn_r")
-        assert view["start"] == ("Absolute", 5_000_000_000 if nn else 0), name
-        assert view["end"] == ("Infinite", None), name
+        assert view["x_axis"] == (1, ("Absolute", 0), ("Infinite", None)), name  # Independent
+        after = (("Absolute", 5_000_000_000), ("Infinite", None))
+        assert view["data"] == (after if nn else None), name
         assert view["legend"] == 2, name  # Corner2D.RightTop
         queries = [q.replace("$origin", str(view["origin"])) for q in view["contents"]]
         series = [n for e, ns in names.items() for q in queries if shown_by(e, q) for n in ns]

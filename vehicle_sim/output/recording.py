@@ -17,7 +17,7 @@ ground station's recording of a SITL run, `gcs.recording`).
 | path | archetype | instances | what |
 |---|---|---|---|
 | `/map/hulls` | LineStrips2D | vessels | the hull outline to scale (L × B) at (x, y, ψ) |
-| `/map/trails` | Points2D | vessels | positions; the map shows all up to the time cursor |
+| `/map/trails` | Points2D | vessels | positions; the map shows all up to the cursor |
 | `/map/los` | Arrows2D | followers | line of sight follower → leader: ρ, λ of (8)-(9) |
 | `/map/targets` | Points2D | followers | commanded point p_j − ρ_c[cos λ_c, sin λ_c] (no label) |
 | `/series/u`, `/series/r` | Scalars | vessels | surge speed (m/s), yaw rate (rad/s) |
@@ -167,7 +167,7 @@ class RecorderConfig:
     """What a recording holds and how it is drawn."""
 
     rate_hz: float = 50.0  # decimation: the first sample of every 1/rate_hz s is kept
-    map_rate_hz: float = 10.0  # the same for hulls, LOS lines and formation points
+    map_rate_hz: float = 10.0  # the same for the map: hulls, trails, LOS lines, points
     hull_length_m: float = 1.255  # CyberShip II, L of shared/reference/vessel_model.md
     hull_beam_m: float = 0.29  # CyberShip II's beam (drawing only)
     viewer_port: int = 9876  # --spawn: the viewer's gRPC port on 127.0.0.1
@@ -293,8 +293,9 @@ class FormationRecorder(Closable):
 
     def blueprint(self) -> rrb.Blueprint:
         """The map (trails up to the time cursor; framed on what `log_plant` drew so far)
-        beside tabs of time series on `sim_time`, each showing the whole run (the NN views
-        from `nn_view_start_s`, after the start-up transient that would scale them)."""
+        beside tabs of time series on `sim_time`, each plot's time axis over the whole run
+        (the NN plots scaled to their data from `nn_view_start_s`, after the start-up
+        transient whose spikes would set the scale)."""
         trails = rrb.VisibleTimeRanges(
             timeline=TIMELINE,
             start=rrb.TimeRangeBoundary.infinite(),
@@ -306,13 +307,17 @@ class FormationRecorder(Closable):
             overrides={"/map/trails": trails},
             visual_bounds=self._map_bounds(),
         )
-        whole_run, after_transient = (
-            rrb.VisibleTimeRange(
-                TIMELINE,
-                start=rrb.TimeRangeBoundary.absolute(seconds=start_s),
+        whole_run = rrb.TimeAxis(  # the x axis: from 0 to the end, wherever the cursor is
+            link=rrb.components.LinkAxis.Independent,
+            view_range=rrb.TimeRange(
+                start=rrb.TimeRangeBoundary.absolute(seconds=0.0),
                 end=rrb.TimeRangeBoundary.infinite(),
-            )
-            for start_s in (0.0, self.config.nn_view_start_s)
+            ),
+        )
+        after_transient = rrb.VisibleTimeRange(  # the data the NN plots are scaled to
+            TIMELINE,
+            start=rrb.TimeRangeBoundary.absolute(seconds=self.config.nn_view_start_s),
+            end=rrb.TimeRangeBoundary.infinite(),
         )
         tabs = rrb.Tabs(
             *[
@@ -322,7 +327,8 @@ class FormationRecorder(Closable):
                             origin=f"/series/{leaf}",
                             contents=[f"$origin/{kind}/**" for kind in kinds] or "$origin/**",
                             name=title,
-                            time_ranges=after_transient if leaf in _NN_LEAVES else whole_run,
+                            axis_x=whole_run,
+                            time_ranges=after_transient if leaf in _NN_LEAVES else None,
                             plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.RightTop),
                         )
                         for leaf, kinds, title in views
@@ -439,8 +445,8 @@ class FormationRecorder(Closable):
 
         Hulls, trails, u, r, τ of every vessel; for every follower its LOS line and
         commanded formation point, ρ and λ of (8)-(9) from the true positions, and ρ_c,
-        λ_c; hulls, LOS lines and points at `map_rate_hz` (what the map shows at the time
-        cursor), the rest at `rate_hz`. Call with consecutive chunks; each call ends with
+        λ_c; the map (hulls, trails, LOS lines and points) at `map_rate_hz`, the series
+        at `rate_hz`. Call with consecutive chunks; each call ends with
         a flush (unless `flush` is False: a run logged at once), so a writer that is
         killed keeps everything its completed calls logged.
         """
@@ -469,9 +475,17 @@ class FormationRecorder(Closable):
                 self._flush_file()
 
     def _log_map_rows(self, t: FloatArray, x: FloatArray) -> None:
-        """Hull outlines, LOS lines and formation points of the rows the map decimation kept."""
+        """Hull outlines, trails, LOS lines and formation points of the rows the map
+        decimation kept."""
+        per_vessel = np.full(len(t), len(self._labels))
         hulls = rr.LineStrips2D.columns(strips=self._hulls(x.reshape(-1, 6)))
-        self._send("/map/hulls", t, hulls.partition(np.full(len(t), len(self._labels))))
+        self._send("/map/hulls", t, hulls.partition(per_vessel))
+        trails = _to_map(x[:, :, :2].reshape(-1, 2))
+        lo, hi = trails.min(axis=0), trails.max(axis=0)
+        if self._extent is not None:
+            lo, hi = np.minimum(lo, self._extent[0]), np.maximum(hi, self._extent[1])
+        self._extent = lo, hi
+        self._send("/map/trails", t, rr.Points2D.columns(positions=trails).partition(per_vessel))
         if not self._follower_ids:
             return
         k, f = len(t), len(self._follower_ids)
@@ -485,14 +499,7 @@ class FormationRecorder(Closable):
         self._send("/map/targets", t, rr.Points2D.columns(positions=target).partition(per_row))
 
     def _log_plant_rows(self, t: FloatArray, x: FloatArray, tau: FloatArray) -> None:
-        """The rows of log_plant that the decimation kept: trails and series."""
-        per_row = np.full(len(t), len(self._labels))
-        trails = _to_map(x[:, :, :2].reshape(-1, 2))
-        lo, hi = trails.min(axis=0), trails.max(axis=0)
-        if self._extent is not None:
-            lo, hi = np.minimum(lo, self._extent[0]), np.maximum(hi, self._extent[1])
-        self._extent = lo, hi
-        self._send("/map/trails", t, rr.Points2D.columns(positions=trails).partition(per_row))
+        """The rows of log_plant that the decimation kept: the series."""
         for leaf, values in (
             ("u", x[:, :, 3]),
             ("r", x[:, :, 5]),
