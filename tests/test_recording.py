@@ -146,7 +146,8 @@ def assert_recording(
     path: Path, entities: dict[str, str], last_step_s: float, labels: list[str] = LABELS
 ) -> dict[str, tuple[int, int, float, float]]:
     """Every entity present with its archetype, with a row at every 1/50 s (the map's
-    at every 1/10 s) from 0 to the last step `last_step_s` on sim_time; every vessel
+    at every 1/10 s, the constant commands' at the first and last of each call) from 0 to
+    the last step `last_step_s` on sim_time; every vessel
     named on the map and in the legends, and nothing else labelled on the map."""
     found = archetypes(path)
     spans = timelines(path)
@@ -154,8 +155,9 @@ def assert_recording(
         assert archetype in found.get(entity, set()), f"{entity}: {found.get(entity)}"
         rate = 10 if entity in MAP_ENTITIES else 50
         last_s = np.floor(last_step_s * rate + 1e-6) / rate
-        _, n, first, last = spans[entity]
-        assert (n, first) == (round(last_s * rate) + 1, 0.0), f"{entity}: {spans[entity]}"
+        chunks, n, first, last = spans[entity]
+        rows = 2 * chunks if entity.endswith("/command") else round(last_s * rate) + 1
+        assert (n, first) == (rows, 0.0), f"{entity}: {spans[entity]}"
         assert last == pytest.approx(last_s, abs=1e-9), f"{entity}: {spans[entity]}"
     assert static_cell(path, "/map/hulls", "LineStrips2D:labels") == f"[{', '.join(labels)}]"
     assert static_cell(path, "/series/u", "SeriesLines:names") == f"[{', '.join(labels)}]"

@@ -23,7 +23,7 @@ ground station's recording of a SITL run, `gcs.recording`).
 | `/series/u`, `/series/r` | Scalars | vessels | surge speed (m/s), yaw rate (rad/s) |
 | `/series/tau_u`, `/series/tau_r` | Scalars | vessels | applied τ_u (N), τ_r (N·m) |
 | `/series/rho/true`, `/series/lambda/true` | Scalars | followers | ρ (m), λ (deg) of (8)-(9) |
-| `/series/rho/command`, `/series/lambda/command` | Scalars | followers | ρ_c, λ_c |
+| `/series/rho/command`, `/series/lambda/command` | Scalars | followers | ρ_c, λ_c (2 rows a call) |
 | `/series/rho/measured`, `/series/lambda/measured` | Scalars | followers | the controller's s |
 | `/series/rho/filtered`, `/series/lambda/filtered` | Scalars | followers | s_d = c/(s+c)·s_c |
 | `/series/nn_u/nn`, `/series/nn_r/nn` | Scalars | followers | NN output Ŵᵀσ(V̂ᵀξ) of (39) |
@@ -517,13 +517,14 @@ class FormationRecorder(Closable):
         leader = ne[:, self._leader_rows].reshape(-1, 2)
         s = los_measurement(own, leader).reshape(k, f, 2)  # (8)-(10)
         rows = self._follower_rows
+        ends = t[[0, -1]]  # the scenario's command is constant: a line through 2 rows a call
         for col, (leaf, symbol, scale) in enumerate((("rho", "ρ", 1.0), ("lambda", "λ", _DEG))):
-            for kind, values in (
-                ("true", s[:, :, col]),
-                ("command", np.broadcast_to(self._s_c[:, col], (k, f))),
+            for kind, times, values in (
+                ("true", t, s[:, :, col]),
+                ("command", ends, np.broadcast_to(self._s_c[:, col], (2, f))),
             ):
                 names, colors = self._follower_style(rows, symbol, kind)
-                self._scalars(f"/series/{leaf}/{kind}", t, values * scale, names, colors)
+                self._scalars(f"/series/{leaf}/{kind}", times, values * scale, names, colors)
 
     def log_follower(
         self,
