@@ -23,7 +23,16 @@ from sitl_helpers import (
     sitl_command,
     terminate,
 )
-from test_recording import PLANT_ENTITIES, _seconds, archetypes, rrd, static_cell, timelines
+from test_recording import (
+    PLANT_ENTITIES,
+    _seconds,
+    archetypes,
+    blueprints,
+    recording_names,
+    rrd,
+    static_cell,
+    timelines,
+)
 
 from gcs.recording import TelemetryRecording
 from vehicle_sim.output import rerun_cli
@@ -38,6 +47,8 @@ RERUN_ENV = {**ENV, "RERUN_ANALYTICS": "0"}
 TELEMETRY = {  # what the ground station records of every follower
     f"/series/{leaf}/{kind}": "Scalars"
     for kind, leaves in (
+        ("measured", ("rho", "lambda")),
+        ("filtered", ("rho", "lambda")),
         ("error", ("rho_err", "lambda_err")),
         ("nn", ("nn_u", "nn_r")),
         ("estimate", ("varrho_0", "varrho_1")),
@@ -110,7 +121,8 @@ class Vehicle:
 
 
 def _telemetry(follower: Vehicle, ms: int, k: float) -> list[mavlink.MAVLink_message]:
-    values = {"rho_err": 0.1 * k, "lam_err": -0.01 * k, "nn_u": 1.0 + k, "nn_r": 0.5 - k}
+    values = {"rho": 2.0 + 0.1 * k, "lam": -0.5 + 0.01 * k}
+    values |= {"rho_err": 0.1 * k, "lam_err": -0.01 * k, "nn_u": 1.0 + k, "nn_r": 0.5 - k}
     values |= {"varrho_0": 0.2 + k, "varrho_1": 0.3 + k}
     return [follower.named(ms, name, v) for name, v in values.items()]
 
@@ -146,6 +158,12 @@ def test_telemetry_recording(tmp_path: Path) -> None:
     assert not [e for e in found if e.startswith("/map/") and e != "/map/targets/1"], found
     assert scalars(path, "/series/lambda_err/error/1")[3] == (1.5, pytest.approx(-1.718873))
     assert scalars(path, "/series/nn_r/nn/2")[4] == (2.0, pytest.approx(-3.5))
+    assert scalars(path, "/series/rho/measured/1")[3] == (1.5, pytest.approx(2.3))
+    # s_d = s − s_e: ρ_d = 2.0 m, λ_d = −0.5 + 0.02·k rad
+    assert [v for _, v in scalars(path, "/series/rho/filtered/2")] == pytest.approx([2.0] * 10)
+    lam_d = scalars(path, "/series/lambda/filtered/1")[5]
+    assert lam_d == (2.5, pytest.approx(math.degrees(-0.5 + 0.1), abs=1e-4))
+    assert static_cell(path, "/series/rho/filtered/1", "SeriesLines:names") == "[F1 ρ_d]"
     assert static_cell(path, "/series/rho_err/error/1", "SeriesLines:names") == "[F1 ρ − ρ_d]"
     assert static_cell(path, "/series/varrho_1/estimate/2", "SeriesLines:names") == "[F2 ϱ̂₁]"
 
@@ -162,7 +180,7 @@ def test_telemetry_recording(tmp_path: Path) -> None:
     bearing = math.radians(-45.0)
     assert east == pytest.approx(0.0 - 3.0 * math.sin(bearing), abs=1e-5)
     assert -minus_north == pytest.approx(leader_north - 3.0 * math.cos(bearing), abs=1e-5)
-    assert static_cell(path, "/map/targets/1", "Points2D:labels") == "[F1* set]"
+    assert "labels" not in rrd("print", "-vvv", "--entity", "/map/targets/1", path).stdout
 
 
 def test_ctrl_c_during_a_flush_loses_no_rows(tmp_path: Path) -> None:
@@ -187,19 +205,22 @@ def test_ctrl_c_during_a_flush_loses_no_rows(tmp_path: Path) -> None:
         recording.recorder.log_follower = interrupted  # type: ignore[method-assign]
         with pytest.raises(KeyboardInterrupt):
             recording.flush()
-        assert len(calls) == 6  # 2 followers × (s_e, nn_output, varrho_hat), then the signal
+        assert len(calls) == 10  # 2 followers × (s, s_e, s_d, nn_output, varrho_hat), then it
     spans = timelines(path)
     for fid in (1, 2):
         for entity in TELEMETRY:
             assert spans[f"{entity}/{fid}"] == (1, 6, 0.0, 2.5), (entity, fid)
 
 
-def _plant_part(path: Path, recording_id: str, steps: int = 200) -> None:
+def _plant_part(path: Path, recording_id: str, steps: int = 200, chunk: int = 200) -> None:
+    """The simulator's part: `steps` steps logged `chunk` at a time (a chunk per entity
+    each, as a real-time simulator logs every wall second)."""
     t = np.arange(steps) * 0.01
     states = np.repeat(SCENARIO.initial_states()[None], steps, axis=0)
     tau = np.zeros((steps, len(SCENARIO.vessels), 2))
     with FormationRecorder(path, SCENARIO, recording_id) as recorder:
-        recorder.log_plant(t, states, tau)
+        for a in range(0, steps, chunk):
+            recorder.log_plant(t[a : a + chunk], states[a : a + chunk], tau[a : a + chunk])
 
 
 def _telemetry_part(path: Path, recording_id: str) -> None:
@@ -211,19 +232,26 @@ def _telemetry_part(path: Path, recording_id: str) -> None:
 
 
 def test_merge_recordings(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """Two parts under one recording id become one recording with both parts' entities;
-    the parts go. A part whose writer was killed (no footer) is merged as far as it can be
-    read and every part is kept; a merge that fails writes nothing and keeps the parts."""
+    """Two parts under one recording id become one recording with both parts' entities,
+    one blueprint (the simulator's) and one name, its chunks compacted; the parts go. A
+    part whose writer was killed (no footer) is merged as far as it can be read and every
+    part is kept; a merge that fails writes nothing and keeps the parts."""
     sim, gcs, out = tmp_path / "sim.rrd", tmp_path / "gcs.rrd", tmp_path / "formation.rrd"
-    _plant_part(sim, "merged")
+    _plant_part(sim, "merged", steps=1000, chunk=10)  # 100 chunks of every plant entity
     _telemetry_part(gcs, "merged")
+    sim_chunks = timelines(sim)
     result = merge_recordings([sim, gcs, tmp_path / "never-written.rrd"], out)
     assert result.ok, result.text
     assert not sim.exists() and not gcs.exists()
     assert verified(out)
     assert recording_stores(out) == ["merged"]
+    assert len(blueprints(out)) == 1 and recording_names(out) == ["paper-line"]
     found = archetypes(out)
     assert set(PLANT_ENTITIES) | {f"{e}/1" for e in TELEMETRY} <= set(found)
+    merged = timelines(out)
+    for entity in PLANT_ENTITIES:
+        assert sim_chunks[entity][0] == 100 and merged[entity][0] == 1, entity
+        assert merged[entity][1:] == sim_chunks[entity][1:], entity  # every row kept
 
     _plant_part(sim, "cut")
     _telemetry_part(gcs, "cut")
@@ -243,7 +271,7 @@ def test_merge_recordings(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> No
     monkeypatch.setattr(rerun_cli, "rerun_executable", lambda: str(failing))
     result = merge_recordings([sim, gcs], out)
     assert result == MergeResult(
-        False, "rerun rrd merge failed (no space left on device): sim.rrd, gcs.rrd kept"
+        False, "rerun rrd optimize failed (no space left on device): sim.rrd, gcs.rrd kept"
     )
     assert sim.exists() and gcs.exists() and not out.exists()
     nothing = merge_recordings([tmp_path / "none.rrd"], out)
@@ -281,7 +309,17 @@ def test_sitl_run_merges_both_recordings(tmp_path: Path) -> None:
         assert result.returncode == 0, result.stderr[-3000:]
     assert "recording: formation.rrd: merged from sim.rrd, gcs.rrd" in result.stdout
     _assert_merged_run(out, "sitl-8s", 8.0)
-    assert (out / "formation.rrd").stat().st_size < 2e6
+    path = out / "formation.rrd"
+    assert path.stat().st_size < 2e6
+    assert len(blueprints(path)) == 1 and recording_names(path) == ["paper-line"]
+    # the controllers' values every 0.1 s of simulated time (81 rows in 0 .. 8 s), at a
+    # real-time factor of several (they used to come every 0.1 s of wall time), in one
+    # chunk per entity
+    spans = timelines(path)
+    for fid in FOLLOWERS:
+        for entity in TELEMETRY:
+            chunks, rows, _, _ = spans[f"{entity}/{fid}"]
+            assert chunks == 1 and rows >= 0.9 * 81, (entity, fid, spans[f"{entity}/{fid}"])
 
 
 @pytest.mark.e2e
