@@ -34,8 +34,14 @@ class UserGcs:
 
     def __init__(self, port: int) -> None:
         self.conn = mavutil.mavlink_connection(f"udpin:{HOST}:{port}", source_system=255)
-        self.mav = self.conn.mav
         self.seen: list[mavlink.MAVLink_message] = []
+
+    @property
+    def mav(self) -> mavlink.MAVLink:
+        """The connection's encoder now: pymavlink replaces it when the first MAVLink 2 frame
+        comes in a process whose mavutil started on MAVLink 1 (a copy kept from before would
+        send MAVLink 1, without the extensions such as MISSION_REQUEST_LIST's mission_type)."""
+        return self.conn.mav
 
     def close(self) -> None:
         self.conn.close()

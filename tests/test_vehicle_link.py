@@ -367,11 +367,12 @@ def test_parameter_protocol(fleet: GroundStation):
     for vid in (LEADER, FOLLOWER):
         assert fleet.command(vid, arm, 1.0) == mavlink.MAV_RESULT_ACCEPTED
 
-    # settled: 20 range samples in a row (≈ 2 s of wall time, 8 s simulated) within 0.5 m
-    # (a single sample can catch the overshoot of the 2 → 4 m step: seen at 4.50 m)
-    deadline = time.monotonic() + 60.0
+    # settled within 120 s of simulated time (the follower's time_boot_ms, however slowly a
+    # loaded machine runs the stack): 20 range samples in a row within 0.5 m (a single
+    # sample can catch the overshoot of the 2 → 4 m step: seen at 4.50 m)
+    start_ms = fleet.wait_type(FOLLOWER, "LOCAL_POSITION_NED").time_boot_ms
     in_a_row, ranges = 0, []
-    while time.monotonic() < deadline and in_a_row < 20:
+    while in_a_row < 20 and _sim_ms(fleet) - start_ms < 120_000:
         ranges.append(_range_m(fleet))
         in_a_row = in_a_row + 1 if abs(ranges[-1] - 4.0) <= 0.5 else 0
     assert in_a_row == 20, f"commanded 4 m; last ranges {[round(r, 2) for r in ranges[-25:]]}"
@@ -388,6 +389,11 @@ def test_ground_station_lost_holds(fleet: GroundStation):
     assert any(
         vid == LEADER and text.startswith("HOLD: ground station lost") for vid, text in fleet.texts
     ), fleet.texts
+
+
+def _sim_ms(gcs: GroundStation) -> int:
+    """The simulated time of the follower's newest position, ms (its time_boot_ms)."""
+    return gcs.latest[(FOLLOWER, "LOCAL_POSITION_NED")].time_boot_ms
 
 
 def _range_m(gcs: GroundStation) -> float:
@@ -434,10 +440,11 @@ def test_mavproxy_detects_arms_commands_and_sets_parameters(tmp_path: Path, sitl
             at = mavproxy.send("param show FORM_RANGE_M")
             shown = mavproxy.wait("FORM_RANGE_M", after=at).split()[-1]
         assert shown == "4.0", f"MAVProxy shows FORM_RANGE_M {shown}"
-        deadline = time.monotonic() + 60.0
-        while time.monotonic() < deadline and abs(_range_m(gcs) - 4.0) > 0.5:
+        # within 60 s of simulated time (the follower's time_boot_ms), however slowly the
+        # loaded machine runs the stack
+        set_at_ms = gcs.wait_type(FOLLOWER, "LOCAL_POSITION_NED").time_boot_ms
+        while abs((final := _range_m(gcs)) - 4.0) > 0.5 and _sim_ms(gcs) - set_at_ms < 60_000:
             pass
-        final = _range_m(gcs)
         assert abs(final - 4.0) <= 0.5, f"range {start_range:.2f} -> {final:.2f} m, commanded 4"
     finally:
         mavproxy.close()
