@@ -689,7 +689,9 @@ class VesselAutopilot:
             self._controller_clean = True
             self.last_step = None
         self.steps += 1
-        self.last_answer = ActuatorFrame(t, tau, self.armed)
+        out = self.last_step.followers if self.last_step is not None else None
+        nu_d_dot = out.nu_d_dot[0] if out is not None else None  # for the simulator's f_i
+        self.last_answer = ActuatorFrame(t, tau, self.armed, nu_d_dot)
         return self.last_answer
 
     def run(self, should_stop: Callable[[], bool]) -> None:

@@ -16,8 +16,8 @@ its simulated time time_boot_ms / 1000 (`sim_time`, as the simulator's recording
 
 Each pair once both values of one time_boot_ms have come (a message each); s_d once s
 and s − s_d of one time_boot_ms have. The vessels send them every 0.1 s of simulated
-time (`autopilot.vehicle_interface`). f_i of (38) is not recorded in SITL: it needs the
-plant's forces and the controller's ν̇_d, which no one process has.
+time (`autopilot.vehicle_interface`). f_i of (38) is the simulator's to record (it has
+the plant's forces, and each follower's ν̇_d comes with its controls).
 
 Commands set at run time (`param set <id> FORM_RANGE_M|FORM_BEAR_DEG`): the simulator's
 recording draws the scenario's ρ_c, λ_c (`/series/{rho,lambda}/command`, `/map/targets`)

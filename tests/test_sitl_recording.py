@@ -34,11 +34,13 @@ from test_recording import (
     timelines,
 )
 
+from autopilot.gains import gains_by_name
 from gcs.recording import TelemetryRecording
 from vehicle_sim.output import rerun_cli
 from vehicle_sim.output.recording import FormationRecorder
 from vehicle_sim.output.rerun_cli import MergeResult, merge_recordings
 from vehicle_sim.plant.scenario import load_scenario
+from vehicle_sim.runs import inprocess
 from vehicle_sim.wire.sitl_protocol import mavlink, new_codec
 
 SCENARIO = load_scenario("paper-line")
@@ -320,6 +322,16 @@ def test_sitl_run_merges_both_recordings(tmp_path: Path) -> None:
         for entity in TELEMETRY:
             chunks, rows, _, _ = spans[f"{entity}/{fid}"]
             assert chunks == 1 and rows >= 0.9 * 81, (entity, fid, spans[f"{entity}/{fid}"])
+    # f_i of (38) from the truth, as asv-run records it: the simulator's forces and the ν̇_d
+    # each follower sent with its controls (float32), against asv-run's of the same run
+    ref = inprocess.run(SCENARIO, gains_by_name("default"), 8.0, 0.01)
+    for j, fid in enumerate(ref.follower_ids):
+        for c, channel in enumerate(("nn_u", "nn_r")):
+            got = scalars(path, f"/series/{channel}/f_true/{fid}")
+            assert len(got) >= 0.9 * 8.0 * 50, (fid, channel, len(got))  # the plant's 50 Hz
+            k = np.round(np.array([t for t, _ in got]) / 0.01).astype(int)
+            want = ref.f_true[k, j, c]
+            np.testing.assert_allclose([v for _, v in got], want, rtol=1e-3, atol=1e-3)
 
 
 @pytest.mark.e2e

@@ -257,3 +257,10 @@ def reduce_to_surge_yaw(model: VesselModel, force: FloatArray) -> FloatArray:
 def surge_yaw_inertia(model: VesselModel) -> FloatArray:
     """Diagonal of M̄ in (6): [m11, m33_bar]."""
     return np.array([model.m11, model.m33_bar])
+
+
+def uncertain_dynamics(model: VesselModel, force: FloatArray, nu_d_dot: FloatArray) -> FloatArray:
+    """f_i of (38) from the truth, (..., 2): the surge/yaw channels of the unforced right-hand
+    side of (6), `force` (..., 3) (τ_w − C(ν)ν − D(ν)ν − g(ν) at the true ν), less
+    M̄[u̇_d, ṙ_d] of the controller's `nu_d_dot` (..., 2)."""
+    return reduce_to_surge_yaw(model, force) - surge_yaw_inertia(model) * nu_d_dot

@@ -30,7 +30,7 @@ from vehicle_sim.base.arrays import FloatArray, IntArray
 from vehicle_sim.base.errors import ConfigError
 from vehicle_sim.output.metrics import position_errors
 from vehicle_sim.plant.dynamics import STATE_DIM, Dynamics, rk4_kernel
-from vehicle_sim.plant.model import DisturbanceVariant, reduce_to_surge_yaw, surge_yaw_inertia
+from vehicle_sim.plant.model import DisturbanceVariant, uncertain_dynamics
 from vehicle_sim.plant.scenario import Scenario
 
 
@@ -328,13 +328,8 @@ def run(
         if progress is not None:
             progress(loop.k)
     t_s = np.arange(steps) * dt_s
-    # f_i of (38) from the truth: the right-hand side of (6) with τ = 0 at the true ν,
-    # less M̄[u̇_d, ṙ_d]
     force = loop.dynamics.unforced_force_history(t_s, rec.states[:, :, 3:])
-    f_true = (
-        reduce_to_surge_yaw(scenario.model, force[:, fleet.follower_rows])
-        - surge_yaw_inertia(scenario.model) * rec.nu_d_dot
-    )
+    f_true = uncertain_dynamics(scenario.model, force[:, fleet.follower_rows], rec.nu_d_dot)
     return RunRecord(
         scenario=scenario,
         dt_s=dt_s,

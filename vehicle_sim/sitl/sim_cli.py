@@ -10,6 +10,7 @@ import signal
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -24,6 +25,8 @@ from vehicle_sim.base.cli_common import (
 from vehicle_sim.base.udp import LOOPBACK, check_local_address
 from vehicle_sim.output.recording_options import add_recording_options, recorder_from_args
 from vehicle_sim.output.run_output import TrajectoryWriter
+from vehicle_sim.plant.dynamics import Dynamics
+from vehicle_sim.plant.model import uncertain_dynamics
 from vehicle_sim.plant.scenario_options import add_scenario_options, scenario_from_args
 from vehicle_sim.sitl.sim_link import SimLink
 from vehicle_sim.sitl.simulator import (
@@ -35,6 +38,9 @@ from vehicle_sim.sitl.simulator import (
 )
 from vehicle_sim.wire.faults import LinkFaults
 from vehicle_sim.wire.sitl_protocol import SIM_PORT_BASE
+
+if TYPE_CHECKING:
+    from vehicle_sim.output.recording import FormationRecorder
 
 
 def parser() -> argparse.ArgumentParser:
@@ -87,6 +93,26 @@ def _percentile(values: list[float], q: float) -> float | None:
     return float(np.percentile(values, q)) if values else None
 
 
+def _log_f_true(
+    recorder: FormationRecorder,
+    dynamics: Dynamics,
+    t_s: np.ndarray,
+    states: np.ndarray,
+    nu_d_dot: np.ndarray,
+) -> None:
+    """f_i of (38) from the truth, as asv-run records it: the plant's unforced forces at the
+    true ν of these steps, less M̄ times the ν̇_d each follower reported with its controls
+    (steps without one are left out)."""
+    force = dynamics.unforced_force_history(t_s, states[:, :, 3:])
+    f_true = uncertain_dynamics(dynamics.model, force, nu_d_dot)
+    scenario = recorder.scenario
+    for v in scenario.followers:
+        f = f_true[:, scenario.index[v.id]]
+        have = np.isfinite(f).all(axis=1)
+        if have.any():
+            recorder.log_follower(v.id, t_s[have], f_true=f[have])
+
+
 def _main(argv: list[str] | None) -> int:
     args = parser().parse_args(argv)
     check_local_address(args.host, "--host")
@@ -109,15 +135,20 @@ def _main(argv: list[str] | None) -> int:
     recorder = recorder_from_args(args, scenario, out)
     trajectories = TrajectoryWriter(out / "trajectories.csv", np.array(ids))
 
-    def on_steps(t_s: np.ndarray, states: np.ndarray, tau: np.ndarray) -> None:
+    def on_steps(
+        t_s: np.ndarray, states: np.ndarray, tau: np.ndarray, nu_d_dot: np.ndarray
+    ) -> None:
         trajectories.append(t_s, states, tau)  # as the run goes: a killed run keeps its past
         if recorder is not None:
             recorder.log_plant(t_s, states, tau)
+            _log_f_true(recorder, sim.dynamics, t_s, states, nu_d_dot)
 
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     print(f"READY {' '.join(map(str, link.ports))}", flush=True)
     # a new reset counter per simulator process: autopilots see a restarted simulator
     sim = Simulator(scenario, clock, link, reset_counter=int(time.time()) % 256)
+    if recorder is not None:  # its kernel compiled (or loaded) now, not at the first chunk
+        sim.dynamics.unforced_force_history(np.zeros(1), np.zeros((1, len(ids), 3)))
     try:
         sim.wait_for_autopilots()
         result = sim.run(lambda k, total: print(f"PROGRESS {k} {total}", flush=True), on_steps)

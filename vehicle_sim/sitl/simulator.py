@@ -102,6 +102,7 @@ class Simulator:
         n = len(self.ids)
         self.states = np.zeros((self.steps, n, STATE_DIM))
         self.tau = np.zeros((self.steps, n, 2))
+        self.nu_d_dot = np.full((self.steps, n, 2), np.nan)  # what followers report, for f_i
         self.done = 0  # steps recorded so far
         self.silent = [False] * n
         self.rejoining = [False] * n
@@ -141,7 +142,9 @@ class Simulator:
         if self.link.stats[i].reject("actuator frame with a wrong step counter"):
             log.warning("vessel %d: ignoring actuator frame with a wrong step counter", vid)
 
-    def _handle(self, rec: Received, t_usec: int, tau: FloatArray, sent_s: list[float]) -> bool:
+    def _handle(
+        self, rec: Received, t_usec: int, tau: FloatArray, nu_d_dot: FloatArray, sent_s: list[float]
+    ) -> bool:
         """Take one received frame; True if it answers this step."""
         i, frame = rec.index, rec.actuators
         if frame is None or frame.time_usec != t_usec:
@@ -151,6 +154,8 @@ class Simulator:
                 self.rejoining[i] = True  # alive again: wait for it from the next step on
             return False
         tau[i] = frame.tau if frame.armed else 0.0
+        if frame.nu_d_dot is not None:
+            nu_d_dot[i] = frame.nu_d_dot
         if sent_s[i] > 0:  # not resent: a latency of the stack, not of a lost datagram
             latency_s = time.perf_counter() - sent_s[i]
             self.result.step_latency_us.append(1e6 * latency_s)
@@ -161,7 +166,12 @@ class Simulator:
         return True
 
     def _exchange_lockstep(
-        self, t_usec: int, tau: FloatArray, sent_s: list[float], frames: list[StateFrame]
+        self,
+        t_usec: int,
+        tau: FloatArray,
+        nu_d_dot: FloatArray,
+        sent_s: list[float],
+        frames: list[StateFrame],
     ) -> None:
         """Wait for this step's controls of every live or rejoining vessel (up to the timeout).
 
@@ -174,7 +184,7 @@ class Simulator:
         # with nobody to wait for, go no faster than real time, so that autopilots
         # coming back are not left behind by a free-running simulator
         for rec in self.link.poll(0.0 if waiting else self.clock.dt_s):
-            if self._handle(rec, t_usec, tau, sent_s):
+            if self._handle(rec, t_usec, tau, nu_d_dot, sent_s):
                 waiting.discard(rec.index)
         now = time.monotonic()
         deadline = now + self.clock.autopilot_timeout_s
@@ -188,7 +198,7 @@ class Simulator:
                     sent_s[i] = -1.0
                 resend_at = now + resend_s
             for rec in self.link.poll(min(remaining, resend_at - now)):
-                if self._handle(rec, t_usec, tau, sent_s):
+                if self._handle(rec, t_usec, tau, nu_d_dot, sent_s):
                     waiting.discard(rec.index)
         for i in waiting:
             if self.rejoining[i]:
@@ -199,11 +209,12 @@ class Simulator:
     def run(
         self,
         progress: Callable[[int, int], None] | None = None,
-        on_steps: Callable[[FloatArray, FloatArray, FloatArray], None] | None = None,
+        on_steps: Callable[[FloatArray, FloatArray, FloatArray, FloatArray], None] | None = None,
     ) -> SimResult:
         """Integrate all steps; stops early (results kept) on KeyboardInterrupt.
 
-        `on_steps(t_s, states, tau)` gets the steps recorded since its previous call,
+        `on_steps(t_s, states, tau, nu_d_dot)` gets the steps recorded since its previous call
+        (nu_d_dot: the [u̇_d, ṙ_d] each follower reported with its controls, NaN where none),
         every ON_STEPS_EVERY_S of wall time and once at the end (also when
         interrupted), each step exactly once: the live recording's hook. (By wall time,
         not simulated time: a Rerun call costs ~6 ms whatever its length, so a fast
@@ -214,6 +225,7 @@ class Simulator:
         x = self.scenario.initial_states()
         n = len(self.ids)
         latest = np.zeros((n, 2))  # real-time mode: last controls received per vessel
+        latest_nu_d_dot = np.full((n, 2), np.nan)  # and the ν̇_d reported with them
         last_rx = [time.monotonic()] * n
         start = time.monotonic()
         chunk = max(1, self.steps // 100)
@@ -228,8 +240,9 @@ class Simulator:
                     self.link.send_state(i, frames[i])
                     sent_s.append(time.perf_counter())
                 tau = np.zeros((n, 2))
+                nu_d_dot = np.full((n, 2), np.nan)
                 if c.lockstep:
-                    self._exchange_lockstep(t_usec, tau, sent_s, frames)
+                    self._exchange_lockstep(t_usec, tau, nu_d_dot, sent_s, frames)
                 else:
                     next_wall = start + (k + 1) * c.dt_s / c.speed
                     while True:  # read at least once: a simulator behind schedule still hears
@@ -238,6 +251,8 @@ class Simulator:
                             if rec.actuators is not None:
                                 a = rec.actuators
                                 latest[rec.index] = a.tau if a.armed else 0.0
+                                if a.nu_d_dot is not None:
+                                    latest_nu_d_dot[rec.index] = a.nu_d_dot
                                 rx = time.monotonic()
                                 vid = self.ids[rec.index]
                                 gap = max(
@@ -254,8 +269,10 @@ class Simulator:
                             self._mark_silent(i)
                         self.silent[i] = stale
                         tau[i] = 0.0 if stale else latest[i]
+                        nu_d_dot[i] = np.nan if stale else latest_nu_d_dot[i]
                 self.states[k] = x
                 self.tau[k] = tau
+                self.nu_d_dot[k] = nu_d_dot
                 self.done = k + 1
                 x = self.dynamics.rk4_step(k * c.dt_s, x, tau, c.dt_s)
                 if progress is not None and ((k + 1) % chunk == 0 or k + 1 == self.steps):
@@ -276,10 +293,13 @@ class Simulator:
                 on_steps(*self._recorded(handed, self.done))
         return self.result
 
-    def _recorded(self, start: int, stop: int) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """(t_s, states, tau) of recorded steps start..stop − 1."""
+    def _recorded(
+        self, start: int, stop: int
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """(t_s, states, tau, nu_d_dot) of recorded steps start..stop − 1."""
         return (
             np.arange(start, stop) * self.clock.dt_s,
             self.states[start:stop],
             self.tau[start:stop],
+            self.nu_d_dot[start:stop],
         )

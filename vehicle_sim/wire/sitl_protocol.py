@@ -46,6 +46,7 @@ _NAN21 = [math.nan] * 21
 MAX_POSITION_M = 1e6
 MAX_SPEED_M_S = 100.0
 MAX_YAW_RATE_RAD_S = 100.0
+MAX_ACCELERATION = 100.0  # m/s², rad/s²: a reported ν̇_d beyond it is dropped
 
 
 class ProtocolError(ValueError):
@@ -115,6 +116,9 @@ class ActuatorFrame:
     time_usec: int
     tau: FloatArray  # (2,) [τ_u N, τ_r N·m]
     armed: bool
+    # (2,) [u̇_d m/s², ṙ_d rad/s²] of (23), (30): a follower's controller reports them (in
+    # controls 2-3) so that the simulator can record f_i of (38); the plant does not use them
+    nu_d_dot: FloatArray | None = None
 
 
 @dataclass
@@ -186,6 +190,10 @@ def encode_actuators(
     controls = [0.0] * 16
     controls[0] = float(frame.tau[0]) / limits.surge_force_max_n
     controls[1] = float(frame.tau[1]) / limits.yaw_moment_max_nm
+    if frame.nu_d_dot is not None:
+        controls[2], controls[3] = float(frame.nu_d_dot[0]), float(frame.nu_d_dot[1])
+    else:
+        controls[2] = controls[3] = math.nan  # none (a leader's)
     msg = codec.hil_actuator_controls_encode(
         frame.time_usec,
         controls,
@@ -208,7 +216,10 @@ def decode_actuators(
     )
     yaw = min(max(c1, -1.0), 1.0) * limits.yaw_moment_max_nm
     tau = np.array([surge, yaw])
-    return ActuatorFrame(msg.time_usec, tau, bool(msg.mode & ARMED_FLAG))
+    c2, c3 = msg.controls[2], msg.controls[3]  # ν̇_d, for the recording only: kept if plausible
+    plausible = _finite(c2, c3) and max(abs(c2), abs(c3)) <= MAX_ACCELERATION
+    nu_d_dot = np.array([c2, c3]) if plausible else None
+    return ActuatorFrame(msg.time_usec, tau, bool(msg.mode & ARMED_FLAG), nu_d_dot)
 
 
 def encode_heartbeat(
