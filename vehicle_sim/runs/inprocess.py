@@ -30,7 +30,7 @@ from vehicle_sim.base.arrays import FloatArray, IntArray
 from vehicle_sim.base.errors import ConfigError
 from vehicle_sim.output.metrics import position_errors
 from vehicle_sim.plant.dynamics import STATE_DIM, Dynamics, rk4_kernel
-from vehicle_sim.plant.model import DisturbanceVariant, reduce_to_surge_yaw, surge_yaw_inertia
+from vehicle_sim.plant.model import DisturbanceVariant, uncertain_dynamics
 from vehicle_sim.plant.scenario import Scenario
 
 
@@ -70,6 +70,7 @@ class RunRecord:
     nn_output: FloatArray  # (K, F, 2) Ŵᵀσ(V̂ᵀξ)
     delta_hat: FloatArray  # (K, F, 2) the observer's Δ̂ of (O2) (0 for the robust law)
     f_true: FloatArray  # (K, F, 2) the uncertain dynamics f_i of (38) from the truth
+    varrho_hat: FloatArray  # (K, F, 2) ϱ̂ of (20)
 
     def follower_position_errors(self) -> FloatArray:
         """(K, F) distance of each follower to the point (ρ_c, λ_c) from its leader's position."""
@@ -111,6 +112,7 @@ class Records:
     nn_output: FloatArray  # (K, F, 2)
     delta_hat: FloatArray  # (K, F, 2)
     nu_d_dot: FloatArray  # (K, F, 2) [u̇_d, ṙ_d], for f_i of (38)
+    varrho_hat: FloatArray  # (K, F, 2) ϱ̂ of (20)
 
     @classmethod
     def empty(cls, steps: int, vessels: int, followers: int, with_followers: bool) -> Records:
@@ -118,7 +120,7 @@ class Records:
         return cls(
             np.empty((steps, vessels, STATE_DIM)),
             np.empty((steps, vessels, 2)),
-            *(np.zeros((k, followers, 2)) for _ in range(5)),
+            *(np.zeros((k, followers, 2)) for _ in range(6)),
         )
 
 
@@ -177,7 +179,7 @@ def _advance(
     `noise` (steps, F, 2) or without rows (no noise). Returns the states to go on from."""
     gains, params, model_based, observer, follower_rows, s_c = formation
     leader_kernel_args, leader_rows = leaders
-    states, tau, s_rec, s_d_rec, nn_rec, dh_rec, nu_d_dot_rec = rec
+    states, tau, s_rec, s_d_rec, nn_rec, dh_rec, nu_d_dot_rec, varrho_rec = rec
     with_followers = s_rec.shape[0] > 0
     no_noise = np.zeros((0, 2))
     north, yaw, surge, end = np.int64(0), np.int64(2), np.int64(3), np.int64(STATE_DIM)
@@ -212,6 +214,7 @@ def _advance(
             _store(nn_rec, r, nn_output)
             _store(dh_rec, r, delta_hat)
             _store(nu_d_dot_rec, r, nu_d_dot)
+            _store(varrho_rec, r, formation_state[1])
         formation_state = (s_d, varrho_hat, psi_d, u_d, r_d, w_hat, v_hat, s_hat, delta_l_hat)
         leader_state = (a, surge_integral, heading_integral)
         previous = x
@@ -232,6 +235,8 @@ class ClosedLoop:
     ) -> None:
         self.runs = tuple(runs)
         self.dt_s = dt_s
+        for r in self.runs:
+            r.gains.check_step(dt_s)
         first = self.runs[0].scenario
         n = len(first.vessels)
         self.fleet = FleetControl.stacked([(r.scenario, r.gains) for r in self.runs], leader_gains)
@@ -299,7 +304,16 @@ class ClosedLoop:
             noise,
             self.dynamics.params,
             self.dynamics.kernel_args(len(self.x)),
-            (rec.states, rec.tau, rec.s, rec.s_d, rec.nn_output, rec.delta_hat, rec.nu_d_dot),
+            (
+                rec.states,
+                rec.tau,
+                rec.s,
+                rec.s_d,
+                rec.nn_output,
+                rec.delta_hat,
+                rec.nu_d_dot,
+                rec.varrho_hat,
+            ),
             at,
         )
         self._state = formation_state, leader_state
@@ -336,13 +350,8 @@ def run(
         if progress is not None:
             progress(loop.k)
     t_s = np.arange(steps) * dt_s
-    # f_i of (38) from the truth: the right-hand side of (6) with τ = 0 at the true ν,
-    # less M̄[u̇_d, ṙ_d]
     force = loop.dynamics.unforced_force_history(t_s, rec.states[:, :, 3:])
-    f_true = (
-        reduce_to_surge_yaw(scenario.model, force[:, fleet.follower_rows])
-        - surge_yaw_inertia(scenario.model) * rec.nu_d_dot
-    )
+    f_true = uncertain_dynamics(scenario.model, force[:, fleet.follower_rows], rec.nu_d_dot)
     return RunRecord(
         scenario=scenario,
         dt_s=dt_s,
@@ -358,4 +367,5 @@ def run(
         nn_output=rec.nn_output,
         delta_hat=rec.delta_hat,
         f_true=f_true,
+        varrho_hat=rec.varrho_hat,
     )
