@@ -189,10 +189,9 @@ def test_follower_killed_and_restarted_rejoins(tmp_path: Path):
     """--kill ID@T+D: the autopilot is SIGKILLed and a new one started D s later; it rejoins
     the lockstep with a clean controller, and the simulator and the others never stop."""
     victim = FOLLOWERS[1]
-    # (the restart is 4 s of wall time after the kill, beyond the simulator's 3 s timeout
-    # whatever the boot takes, and the process needs a few more s to boot while the
-    # simulator runs on at full speed: 60 s leave it many steps to serve)
-    out = _run(tmp_path, 60.0, "--kill", f"{victim}@6+4")
+    # (the restart is 2 s of wall time after the kill, and the process needs a few more to
+    # boot, while the simulator runs on at full speed: 60 s leave it many steps to serve)
+    out = _run(tmp_path, 60.0, "--kill", f"{victim}@6+2")
     status = _status(out)
     assert status["steps"] == status["planned_steps"]
     assert status["autopilot_timeouts"].get(str(victim), 0) >= 1

@@ -157,7 +157,7 @@ def parser() -> argparse.ArgumentParser:
         help="allow unsigned ground-station links beyond loopback (--hosts): warns",
     )
     p.add_argument(
-        "--autopilot-timeout", type=positive_float, default=None, help="see asv-sim (3 s)"
+        "--autopilot-timeout", type=positive_float, default=None, help="see asv-sim (1 / 3 s)"
     )
     add_spin_option(p)
     keys = p.add_mutually_exclusive_group()

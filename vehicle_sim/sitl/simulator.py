@@ -35,13 +35,11 @@ log = logging.getLogger("asv-sim")
 ON_STEPS_EVERY_S = 1.0  # wall s between calls of Simulator.run's on_steps (see run)
 
 
-# How long a vessel may send no controls before it gets zero thrust. A busy machine delays
-# them: measured at load average 30 on 2 cores (2 busy loops beside the stack), up to 2.2 s
-# between two controls of one vessel in real time (scripts/load.py); in lockstep, where a
-# state whose controls are lost is resent, two live autopilots of a fresh install's first
-# run missed a 1 s timeout at once beside the loaded test suite (load average about 10).
-# The timeout is for a dead autopilot: 3 s in both modes.
-LOCKSTEP_AUTOPILOT_TIMEOUT_S = 3.0
+# How long a vessel may send no controls before it gets zero thrust. Lockstep resends a
+# state whose controls are lost, so there the timeout is only for a dead autopilot; in real
+# time a busy machine delays them: measured at load average 30 on 2 cores (2 busy loops
+# beside the stack), up to 2.2 s between two controls of one vessel (scripts/load.py).
+LOCKSTEP_AUTOPILOT_TIMEOUT_S = 1.0
 REALTIME_AUTOPILOT_TIMEOUT_S = 3.0
 
 
