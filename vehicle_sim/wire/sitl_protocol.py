@@ -46,7 +46,7 @@ _NAN21 = [math.nan] * 21
 MAX_POSITION_M = 1e6
 MAX_SPEED_M_S = 100.0
 MAX_YAW_RATE_RAD_S = 100.0
-MAX_ACCELERATION = 100.0  # m/s², rad/s²: a reported ν̇_d beyond it is dropped
+MAX_ACCELERATION = 1e4  # m/s², rad/s²: a reported ν̇_d beyond it is dropped (transients: ~10²)
 
 
 class ProtocolError(ValueError):
