@@ -233,6 +233,28 @@ def map_bounds(blueprint: dict[str, dict[str, list]]) -> tuple[list[float], list
     return cell["x_range"], cell["y_range"]
 
 
+def panel_states(blueprint: dict[str, dict[str, list]]) -> dict[str, int]:
+    """Panel -> its PanelState (1 hidden, 2 collapsed, 3 expanded)."""
+    return {
+        path.removeprefix("/"): components[f"{kind}:state"][0][0].as_py()
+        for path, kind in (
+            ("/blueprint_panel", "PanelBlueprint"),
+            ("/selection_panel", "PanelBlueprint"),
+            ("/time_panel", "TimePanelBlueprint"),
+        )
+        if (components := blueprint.get(path)) is not None
+    }
+
+
+def column_shares(blueprint: dict[str, dict[str, list]]) -> list[list[float]]:
+    """The column shares of every container that sets them."""
+    return [
+        c["ContainerBlueprint:col_shares"][0].as_py()
+        for c in blueprint.values()
+        if "ContainerBlueprint:col_shares" in c
+    ]
+
+
 def entity_rows(path: Path, entity: str, component: str) -> list:
     """Every temporal row's value of `component` on `entity`, in time order."""
     reader = rrc.RrdReader(path)
@@ -315,7 +337,10 @@ def test_blueprint_whole_run_legends_and_map_frame(tmp_path: Path) -> None:
     linked to a global range), the NN plots scaled to their data from 5 s (after the
     start-up transient), at most 8 series and a legend in a corner; the map is framed on
     everything the run drew, with a margin and an aspect no thinner than 0.6; the hulls
-    are drawn to scale, L × B, about their centre."""
+    are drawn to scale, L × B, about their centre. The views get the window: the
+    blueprint, selection and time panels collapsed (the time panel keeps its play bar;
+    issue 15's screenshots had plots 380 px wide beside them), the map and the tabs
+    half of it each (the map of a run along a track is taller than wide)."""
     scenario = load_scenario("paper-line")
     t, states, tau = straight_run(scenario, 2001)  # 20 s north at 0.3 m/s
     states[:, :, 2] = np.radians(30.0)  # every hull heading 30° east of north
@@ -330,6 +355,11 @@ def test_blueprint_whole_run_legends_and_map_frame(tmp_path: Path) -> None:
         )
     (blueprint,) = blueprints(path)
     assert recording_names(path) == ["paper-line"]
+    collapsed = 2  # PanelState.Collapsed
+    assert panel_states(blueprint) == dict.fromkeys(
+        ("blueprint_panel", "selection_panel", "time_panel"), collapsed
+    )
+    assert column_shares(blueprint) == [[1.0, 1.0]]
     names = series_names(path)
     views = time_series_views(blueprint)
     assert len(views) == 14, sorted(views)

@@ -295,7 +295,10 @@ class FormationRecorder(Closable):
         """The map (trails up to the time cursor; framed on what `log_plant` drew so far)
         beside tabs of time series on `sim_time`, each plot's time axis over the whole run
         (the NN plots scaled to their data from `nn_view_start_s`, after the start-up
-        transient whose spikes would set the scale)."""
+        transient whose spikes would set the scale). The map and the tabs share the width
+        equally (a run along a track is taller than wide), and the viewer's blueprint,
+        selection and time panels start collapsed (the time panel to its play bar), so
+        that the views get the window."""
         trails = rrb.VisibleTimeRanges(
             timeline=TIMELINE,
             start=rrb.TimeRangeBoundary.infinite(),
@@ -339,8 +342,10 @@ class FormationRecorder(Closable):
             ]
         )
         return rrb.Blueprint(
-            rrb.Horizontal(map_view, tabs, column_shares=[3, 2]),
-            rrb.TimePanel(timeline=TIMELINE),
+            rrb.Horizontal(map_view, tabs, column_shares=[1, 1]),
+            rrb.BlueprintPanel(state=rrb.PanelState.Collapsed),
+            rrb.SelectionPanel(state=rrb.PanelState.Collapsed),
+            rrb.TimePanel(timeline=TIMELINE, state=rrb.PanelState.Collapsed),
         )
 
     def _map_bounds(self) -> rrb.VisualBounds2D | None:
