@@ -192,9 +192,9 @@ def _boundary(union: pa.Array) -> tuple[str, int | None]:
 
 
 def time_series_views(blueprint: dict[str, dict[str, list]]) -> dict[str, dict[str, object]]:
-    """name -> {origin, contents (queries), legend corner, x axis (link, start, end of its
-    view range), data (start, end of its sim_time range; None: the whole timeline)} of
-    every TimeSeriesView."""
+    """name -> {origin, contents (queries), legend corner and visibility, x axis (link,
+    start, end of its view range), data (start, end of its sim_time range; None: the
+    whole timeline)} of every TimeSeriesView."""
     views = {}
     for path, components in blueprint.items():
         kind = components.get("ViewBlueprint:class_identifier")
@@ -204,6 +204,7 @@ def time_series_views(blueprint: dict[str, dict[str, list]]) -> dict[str, dict[s
             "origin": components["ViewBlueprint:space_origin"][0][0].as_py(),
             "contents": blueprint[f"{path}/ViewContents"]["ViewContents:query"][0].as_py(),
             "legend": blueprint[f"{path}/PlotLegend"]["PlotLegend:corner"][0][0].as_py(),
+            "legend_visible": blueprint[f"{path}/PlotLegend"]["PlotLegend:visible"][0][0].as_py(),
         }
         axis = blueprint[f"{path}/TimeAxis"]
         x_range = axis["TimeAxis:view_range"][0].values
@@ -368,7 +369,7 @@ def test_blueprint_whole_run_legends_and_map_frame(tmp_path: Path) -> None:
         assert view["x_axis"] == (1, ("Absolute", 0), ("Infinite", None)), name  # Independent
         after = (("Absolute", 5_000_000_000), ("Infinite", None))
         assert view["data"] == (after if nn else None), name
-        assert view["legend"] == 2, name  # Corner2D.RightTop
+        assert view["legend"] == 2 and view["legend_visible"], name  # Corner2D.RightTop
         queries = [q.replace("$origin", str(view["origin"])) for q in view["contents"]]
         series = [n for e, ns in names.items() for q in queries if shown_by(e, q) for n in ns]
         assert len(series) <= 8, (name, series)
@@ -395,6 +396,37 @@ def test_blueprint_whole_run_legends_and_map_frame(tmp_path: Path) -> None:
         assert along.max() - along.min() == pytest.approx(config.hull_length_m, abs=1e-5)
         assert across.max() - across.min() == pytest.approx(config.hull_beam_m, abs=1e-5)
         assert (along.max() + along.min()) / 2 == pytest.approx(0.0, abs=1e-5)
+
+
+def series_colors(path: Path, entity: str) -> list[int]:
+    """The packed RGBA colours of an entity's series (static SeriesLines:colors)."""
+    for chunk in rrc.RrdReader(path).store().stream():
+        batch = chunk.to_record_batch()
+        if chunk.entity_path == entity and "SeriesLines:colors" in batch.schema.names:
+            return batch.column("SeriesLines:colors")[0].as_py()
+    raise AssertionError(f"no SeriesLines:colors on {entity}")
+
+
+def test_more_than_eight_series_hide_the_legend_and_ten_vessels_get_ten_colours(
+    tmp_path: Path,
+) -> None:
+    """robust-v10 (10 vessels, 9 followers), looked at in the web viewer: legends of 10 and
+    18 series were cut off and covered the plots, and the 10th vessel had the 1st's
+    colour. Every view of it hides its legend (the names show on hover); paper-line's
+    show theirs (see above)."""
+    scenario = load_scenario("robust-v10")
+    assert len(scenario.vessels) == 10
+    t, states, tau = straight_run(scenario, 101)
+    path = tmp_path / "formation.rrd"
+    with FormationRecorder(path, scenario, "v10") as recorder:
+        recorder.log_plant(t, states, tau)
+        f = len(scenario.followers)
+        recorder.log_followers(t, *np.zeros((6, len(t), f, 2)))
+    (blueprint,) = blueprints(path)
+    views = time_series_views(blueprint)
+    assert len(views) == 14
+    assert not any(view["legend_visible"] for view in views.values()), views
+    assert len(set(series_colors(path, "/series/u"))) == 10
 
 
 def test_a_secondary_part_writes_no_blueprint_and_no_name(tmp_path: Path) -> None:

@@ -70,7 +70,8 @@ TIMELINE = "sim_time"
 
 Rgb = tuple[int, int, int]
 
-# one colour per vessel, in scenario order (matplotlib's tab10)
+# one colour per vessel, in scenario order (matplotlib's tab10, its grey last: the map's
+# lines of sight are grey; with 9 colours the 10th vessel of robust-v10 took the first's)
 _PALETTE: tuple[Rgb, ...] = (
     (31, 119, 180),
     (255, 127, 14),
@@ -81,6 +82,7 @@ _PALETTE: tuple[Rgb, ...] = (
     (227, 119, 194),
     (188, 189, 34),
     (23, 190, 207),
+    (127, 127, 127),
 )
 _GREY: Rgb = (150, 150, 150)
 _WHITE: Rgb = (255, 255, 255)
@@ -113,7 +115,9 @@ _CONTROLLER = (
 )
 
 # the time-series views, in tabs of two: (tab, ((entity subtree, kinds of series shown,
-# title), ...)): 8 series or fewer per view (4 followers), so that the legends fit
+# title), ...)): 8 series or fewer per view (4 followers), so that the legends fit; a view
+# of more (robust-v10: 18) hides its legend, which would be cut off and cover the plot
+# (the names show on hover)
 _TABS = (
     (
         "LOS ρ, λ",
@@ -154,6 +158,7 @@ _TABS = (
     ),
 )
 _NN_LEAVES = ("nn_u", "nn_r")  # views that start after the start-up transient
+_LEGEND_ROWS = 8  # the most series a view's legend shows (see _TABS)
 
 # the hull outline in the body frame, in units of (L, B) [forward, starboard]: stern
 # corners, shoulders at L/4 ahead of the centre, the bow; closed
@@ -332,7 +337,10 @@ class FormationRecorder(Closable):
                             name=title,
                             axis_x=whole_run,
                             time_ranges=after_transient if leaf in _NN_LEAVES else None,
-                            plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.RightTop),
+                            plot_legend=rrb.PlotLegend(
+                                corner=rrb.Corner2D.RightTop,
+                                visible=self._series_count(kinds) <= _LEGEND_ROWS,
+                            ),
                         )
                         for leaf, kinds, title in views
                     ],
@@ -347,6 +355,13 @@ class FormationRecorder(Closable):
             rrb.SelectionPanel(state=rrb.PanelState.Collapsed),
             rrb.TimePanel(timeline=TIMELINE, state=rrb.PanelState.Collapsed),
         )
+
+    def _series_count(self, kinds: tuple[str, ...]) -> int:
+        """The series of a view of `kinds` (none: one per vessel), as `asv-run` logs them
+        (a command set at run time, `command_set`, is the exception)."""
+        if not kinds:
+            return len(self._labels)
+        return len(self._follower_ids) * sum(kind != "command_set" for kind in kinds)
 
     def _map_bounds(self) -> rrb.VisualBounds2D | None:
         """The map's frame: every position logged so far (None: none yet), with a margin
