@@ -8,7 +8,9 @@ from pathlib import Path
 
 import numpy as np
 from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
 from vehicle_sim.runs.inprocess import RunRecord
 
@@ -21,9 +23,38 @@ def _subplots(*args: object, **kwargs: object) -> tuple[Figure, Axes | np.ndarra
     return fig, fig.subplots(*args, **kwargs)
 
 
+# Margins around the axes, inches: left (tick labels and a two-line label), right (beyond the
+# legend), bottom (tick labels and label), top (title); the gap between stacked panels
+_MARGINS_IN = (1.0, 0.15, 0.6, 0.4)
+_PANEL_GAP_IN = 0.15
+_DPI = 110
+_PNG_COMPRESSION = 3  # zlib level: a third of level 6's time, files about a tenth larger
+_TRAJECTORY_AXES_H_IN = 5.0
+
+
 def _save(fig: Figure, path: Path) -> Path:
-    fig.tight_layout()
-    fig.savefig(path, dpi=110, bbox_inches="tight")  # the legends outside the axes included
+    """Lay the figure out with fixed margins and the legends beside the axes (the figure
+    widened by the widest legend: the axes keep their size), and save it. Only the legends
+    are measured: a tight layout or bounding box measures every artist, each costing
+    about a draw of the figure."""
+    renderer = FigureCanvasAgg(fig).get_renderer()
+    legends = [leg for ax in fig.axes if (leg := ax.get_legend()) is not None]
+    legend_in = max((leg.get_window_extent(renderer).width for leg in legends), default=0.0)
+    legend_in /= fig.dpi
+    width, height = fig.get_size_inches()
+    width += legend_in
+    fig.set_size_inches(width, height)
+    left, right, bottom, top = _MARGINS_IN
+    rows = fig.axes[0].get_gridspec().nrows
+    panel_in = (height - bottom - top - _PANEL_GAP_IN * (rows - 1)) / rows
+    fig.subplots_adjust(
+        left=left / width,
+        right=1.0 - (right + legend_in + 0.1) / width,  # 0.1: the legend's offset
+        bottom=bottom / height,
+        top=1.0 - top / height,
+        hspace=_PANEL_GAP_IN / panel_in,
+    )
+    fig.savefig(path, dpi=_DPI, pil_kwargs={"compress_level": _PNG_COMPRESSION})
     return path
 
 
@@ -32,13 +63,29 @@ def _legend(ax: Axes, **kwargs: object) -> None:
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, **kwargs)
 
 
+def _title(ax: Axes, text: str) -> None:
+    """The title at the top of the axes (placed, not fitted above the tick labels: these
+    figures have none on top, and fitting measures the whole axes)."""
+    ax.set_title(text, y=1.0)
+
+
+def _log_y(ax: Axes) -> None:
+    """A logarithmic y axis labelled at 1, 2, 3 and 5 of each decade in plain numbers (0.3,
+    1, 5; mathematical text for 10^k costs more than drawing the rest of the figure), the
+    other minor ticks unlabelled."""
+    ax.set_yscale("log")
+    ax.yaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 3.0, 5.0)))
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda y, _: f"{y:g}"))
+    ax.yaxis.set_minor_formatter(NullFormatter())
+
+
 def _rows(record: RunRecord) -> dict[int, int]:
     return {int(v): k for k, v in enumerate(record.vessel_ids)}
 
 
 def trajectories(record: RunRecord, path: Path) -> Path:
     """Figs. 2 and 9: the formation in the plane (east to the right, north up)."""
-    fig, ax = _subplots(figsize=(7, 6))
+    fig, ax = _subplots(figsize=(7, 6))  # resized to the plane below
     rows = _rows(record)
     for v in record.scenario.vessels:
         xy = record.states[:, rows[v.id], :2]
@@ -55,10 +102,17 @@ def trajectories(record: RunRecord, path: Path) -> Path:
             )
     ax.set_xlabel("east y (m)")
     ax.set_ylabel("north x (m)")
-    ax.set_aspect("equal")
+    # the axes as wide as the plane is at a scale that fits 5 inches of height (within
+    # 2.5-9 inches), the data limits then widened to the axes for one metre per metre
+    ne = record.states[:, :, :2].reshape(-1, 2)
+    north_m, east_m = np.ptp(ne, axis=0) + 1.0
+    axes_w_in = float(np.clip(_TRAJECTORY_AXES_H_IN * east_m / north_m, 2.5, 9.0))
+    left, right, bottom, top = _MARGINS_IN
+    fig.set_size_inches(axes_w_in + left + right, _TRAJECTORY_AXES_H_IN + bottom + top)
+    ax.set_aspect("equal", adjustable="datalim")
     ax.grid(alpha=0.3)
     _legend(ax)
-    ax.set_title(f"{record.scenario.name}: formation trajectories")
+    _title(ax, f"{record.scenario.name}: formation trajectories")
     return _save(fig, path)
 
 
@@ -76,7 +130,7 @@ def nn_approximation(record: RunRecord, channel: int, path: Path) -> Path:
         ax.set_ylabel(f"F{record.follower_ids[j]} ({unit})")
         ax.grid(alpha=0.3)
     _legend(axes[0, 0])
-    axes[0, 0].set_title(f"NN approximation of the uncertain dynamics in {name}")
+    _title(axes[0, 0], f"NN approximation of the uncertain dynamics in {name}")
     axes[-1, 0].set_xlabel("t (s)")
     return _save(fig, path)
 
@@ -94,7 +148,7 @@ def control_efforts(record: RunRecord, path: Path) -> Path:
     for ax in (a, b):
         ax.grid(alpha=0.3)
     _legend(a)
-    a.set_title("Control efforts of the followers")
+    _title(a, "Control efforts of the followers")
     return _save(fig, path)
 
 
@@ -111,7 +165,7 @@ def _state_plot(record: RunRecord, column: int, ylabel: str, title: str, path: P
     ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
     _legend(ax)
-    ax.set_title(title)
+    _title(ax, title)
     return _save(fig, path)
 
 
@@ -122,12 +176,12 @@ def formation_errors(record: RunRecord, path: Path) -> Path:
     for j, fid in enumerate(record.follower_ids):
         spec = record.scenario.vessel(int(fid))
         ax.plot(record.t_s, errors[:, j], lw=1.0, label=f"F{fid} ({spec.controller.value})")
-    ax.set_yscale("log")
+    _log_y(ax)
     ax.set_xlabel("t (s)")
     ax.set_ylabel("position error (m)")
     ax.grid(alpha=0.3, which="both")
     _legend(ax)
-    ax.set_title("Formation position error")
+    _title(ax, "Formation position error")
     return _save(fig, path)
 
 
@@ -142,11 +196,11 @@ def law_comparison(records: dict[str, RunRecord], path: Path) -> Path:
         for j, ax in enumerate(axes[:, 0]):
             ax.plot(record.t_s, errors[:, j], lw=0.9, label=label)
     for j, ax in enumerate(axes[:, 0]):
-        ax.set_yscale("log")
+        _log_y(ax)
         ax.set_ylabel(f"F{first.follower_ids[j]} error (m)")
         ax.grid(alpha=0.3, which="both")
     _legend(axes[0, 0])
-    axes[0, 0].set_title(f"{first.scenario.name}: formation position error")
+    _title(axes[0, 0], f"{first.scenario.name}: formation position error")
     axes[-1, 0].set_xlabel("t (s)")
     return _save(fig, path)
 
@@ -170,11 +224,11 @@ def steady_error_sweep(
         b.plot(x, sat.max(axis=1), "o-", color=line.get_color(), lw=1.2, label=label)
     if reference is not None:
         a.plot(x, reference[0], "k:", lw=1.0, label=reference[1])
-    a.set_yscale("log")
+    _log_y(a)
     a.set_ylabel("steady position error (m RMS)")
     a.grid(alpha=0.3, which="both")
     _legend(a)
-    a.set_title(title)
+    _title(a, title)
     b.set_ylabel("saturated fraction\nafter 10 s (max)")
     b.set_ylim(-0.05, 1.05)
     b.set_xlabel(x_label)

@@ -129,15 +129,22 @@ def _figures(out: Path) -> Callable[[RunRecord], None]:
     return write
 
 
-def _writers(args: argparse.Namespace, out: Path) -> list[ChildWriter[RunRecord]]:
-    """The child processes that write the figures and the recording (those asked for)."""
-    writers = []
-    if not args.no_figures:
-        writers.append(ChildWriter(f"the figures {out / 'fig*.png'}", lambda: _figures(out)))
-    if not args.no_rrd or args.spawn:
-        what = f"the recording {args.rrd or out / RRD_NAME}"
-        writers.append(ChildWriter(what, lambda: _recording(args, out)))
-    return writers
+def _figures_writer(args: argparse.Namespace, out: Path) -> list[ChildWriter[RunRecord]]:
+    """The child process that draws the figures (if asked for), started before the run:
+    it needs no compiled kernel, so it imports matplotlib while the parent loads them."""
+    if args.no_figures:
+        return []
+    return [ChildWriter(f"the figures {out / 'fig*.png'}", lambda: _figures(out))]
+
+
+def _recording_writer(args: argparse.Namespace, out: Path) -> list[ChildWriter[RunRecord]]:
+    """The child process that writes the recording (if asked for), started at the first
+    step: it computes ρ, λ with a compiled kernel that the parent has loaded by then."""
+    if args.no_rrd and not args.spawn:
+        return []
+    return [
+        ChildWriter(f"the recording {args.rrd or out / RRD_NAME}", lambda: _recording(args, out))
+    ]
 
 
 def _main(argv: list[str] | None) -> int:
@@ -153,7 +160,7 @@ def _main(argv: list[str] | None) -> int:
         raise ConfigError("--vary needs --batch N")
     out = output_dir(args.out or Path("runs") / scenario.name)
     clear_stale_outputs(out)
-    writers: list[ChildWriter[RunRecord]] = []  # started by _run at the first step
+    writers: list[ChildWriter[RunRecord]] = []  # started by _run
     try:
         return _run(args, scenario, gains, noise, out, writers)
     finally:
@@ -182,9 +189,7 @@ def _run(
         if not started:  # the first step compiled the kernels (or loaded them from the cache)
             started = True
             compile_s = compiling.done("kernels ready")
-            # forked now, numba set up: the children import matplotlib and rerun while the
-            # loop runs, and the recording's needs no numba start-up of its own
-            writers.extend(_writers(args, out))
+            writers.extend(_recording_writer(args, out))  # imports rerun while the loop runs
             if not args.quiet:
                 from tqdm import tqdm
 
@@ -193,6 +198,7 @@ def _run(
         if bar is not None:
             bar.update(k - bar.n)
 
+    writers.extend(_figures_writer(args, out))
     record = run(scenario, gains, args.duration, args.dt, progress=progress, noise=noise)
     wall = time.perf_counter() - start
     if bar is not None:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import gc
 import multiprocessing
+import threading
 import traceback
 from collections.abc import Callable
 from multiprocessing.connection import Connection
@@ -62,15 +63,32 @@ class ChildWriter(Generic[T]):
         self._proc = context.Process(target=_serve, args=(child, prepare))
         self._proc.start()
         child.close()
-        self._sent = False
+        self._sender: threading.Thread | None = None
+        self._send_error: Exception | None = None
 
     def send(self, value: T) -> None:
-        """The value to write (once)."""
-        self._conn.send(value)
-        self._sent = True
+        """The value to write (once), sent by a thread: the child takes it once it has
+        prepared, and the caller goes on meanwhile."""
+        self._sender = threading.Thread(target=self._send, args=(value,), daemon=True)
+        self._sender.start()
+
+    def _send(self, value: T) -> None:
+        try:
+            self._conn.send(value)
+        except OSError:  # the child has ended: wait() says why
+            pass
+        except Exception as exc:  # not picklable (nothing sent): the child ends, wait() says
+            self._send_error = exc
+            with contextlib.suppress(OSError):
+                self._conn.send(None)
 
     def wait(self) -> None:
         """Return once the output is written; WriterError if it was not."""
+        if self._sender is not None:
+            self._sender.join()
+        if self._send_error is not None:
+            self._proc.join()
+            raise WriterError(self.what, f"not sent: {self._send_error}")
         try:
             reason, details = self._conn.recv()
         except EOFError:
@@ -82,7 +100,7 @@ class ChildWriter(Generic[T]):
 
     def cancel(self) -> None:
         """Nothing to write (the run failed or was interrupted): the child ends."""
-        if not self._sent and self._proc.is_alive():
+        if self._sender is None and self._proc.is_alive():
             with contextlib.suppress(OSError):  # it has ended already
                 self._conn.send(None)
         self._proc.join()
