@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NoReturn
 
 import numpy as np
 
@@ -275,5 +276,18 @@ def main(argv: list[str] | None = None) -> int:
     return run_main("asv-run", lambda: _main(argv))
 
 
+def console() -> NoReturn:
+    """The `asv-run` command: main(), then the process ends without tearing the interpreter
+    down. Its files are closed and its children have ended by then; freeing numba's
+    compiled kernels and every module would only add a fifth of a second to each run."""
+    code = main()
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except OSError:  # the reader of stdout has gone (asv-run ... | head -1)
+        code = code or 1
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    console()
