@@ -36,6 +36,7 @@ LABELS = ["L5", "F1", "F2", "F3", "F4"]  # paper-line, in file order
 
 MAP_ENTITIES = {  # at RecorderConfig.map_rate_hz (10 Hz)
     "/map/hulls": "LineStrips2D",
+    "/map/labels": "Points2D",
     "/map/trails": "Points2D",
     "/map/los": "Arrows2D",
     "/map/targets": "Points2D",
@@ -159,9 +160,9 @@ def assert_recording(
         rows = 2 * chunks if entity.endswith("/command") else round(last_s * rate) + 1
         assert (n, first) == (rows, 0.0), f"{entity}: {spans[entity]}"
         assert last == pytest.approx(last_s, abs=1e-9), f"{entity}: {spans[entity]}"
-    assert static_cell(path, "/map/hulls", "LineStrips2D:labels") == f"[{', '.join(labels)}]"
+    assert static_cell(path, "/map/labels", "Points2D:labels") == f"[{', '.join(labels)}]"
     assert static_cell(path, "/series/u", "SeriesLines:names") == f"[{', '.join(labels)}]"
-    for entity in ("/map/targets", "/map/trails", "/map/los"):
+    for entity in ("/map/hulls", "/map/targets", "/map/trails", "/map/los"):
         assert not any("labels" in c for c in found.get(entity, ())), (entity, found[entity])
     return spans
 
@@ -338,7 +339,7 @@ def test_blueprint_whole_run_legends_and_map_frame(tmp_path: Path) -> None:
     linked to a global range), the NN plots scaled to their data from 5 s (after the
     start-up transient), at most 8 series and a legend in a corner; the map is framed on
     everything the run drew, with a margin and an aspect no thinner than 0.6; the hulls
-    are drawn to scale, L × B, about their centre. The views get the window: the
+    are drawn to scale, L × B, about their centre, their names ahead. The views get the window: the
     blueprint, selection and time panels collapsed (the time panel keeps its play bar;
     issue 15's screenshots had plots 380 px wide beside them), the map and the tabs
     half of it each (the map of a run along a track is taller than wide)."""
@@ -373,10 +374,15 @@ def test_blueprint_whole_run_legends_and_map_frame(tmp_path: Path) -> None:
         queries = [q.replace("$origin", str(view["origin"])) for q in view["contents"]]
         series = [n for e, ns in names.items() for q in queries if shown_by(e, q) for n in ns]
         assert len(series) <= 8, (name, series)
-    # the map: framed on every position, 2 hull lengths (or 10 %) beyond, aspect ≥ 0.6
+    # the map: framed on every position and name (2 hull lengths ahead of the centre), 2
+    # hull lengths (or 10 %) beyond, aspect ≥ 0.6
     (x_lo, x_hi), (y_lo, y_hi) = map_bounds(blueprint)
-    east, minus_north = states[:, :, 1], -states[:, :, 0]
-    margin = 2 * config.hull_length_m
+    ahead = (
+        2 * config.hull_length_m * np.array([np.cos(np.radians(30.0)), np.sin(np.radians(30.0))])
+    )
+    drawn = np.concatenate((states[:, :, :2], states[:, :, :2] + ahead))
+    east, minus_north = drawn[:, :, 1], -drawn[:, :, 0]
+    margin = 2 * config.hull_length_m - 1e-5  # float32 coordinates
     assert x_lo <= east.min() - margin and x_hi >= east.max() + margin
     assert y_lo <= minus_north.min() - margin and y_hi >= minus_north.max() + margin
     width, height = x_hi - x_lo, y_hi - y_lo
@@ -396,6 +402,11 @@ def test_blueprint_whole_run_legends_and_map_frame(tmp_path: Path) -> None:
         assert along.max() - along.min() == pytest.approx(config.hull_length_m, abs=1e-5)
         assert across.max() - across.min() == pytest.approx(config.hull_beam_m, abs=1e-5)
         assert (along.max() + along.min()) / 2 == pytest.approx(0.0, abs=1e-5)
+    # names: two hull lengths ahead of the centre, clear of the hull (issue 15: chips on it)
+    names_at = np.array(entity_rows(path, "/map/labels", "Points2D:positions")[0])
+    centres = np.array([(e, -n) for n, e in scenario.initial_states()[:, :2]])
+    ahead = (names_at - centres) @ heading
+    assert ahead == pytest.approx(2 * config.hull_length_m, abs=1e-5)
 
 
 def series_colors(path: Path, entity: str) -> list[int]:

@@ -17,6 +17,7 @@ ground station's recording of a SITL run, `gcs.recording`).
 | path | archetype | instances | what |
 |---|---|---|---|
 | `/map/hulls` | LineStrips2D | vessels | the hull outline to scale (L × B) at (x, y, ψ) |
+| `/map/labels` | Points2D | vessels | the vessel's name, 2 hull lengths ahead of its centre |
 | `/map/trails` | Points2D | vessels | positions; the map shows all up to the cursor |
 | `/map/los` | Arrows2D | followers | line of sight follower → leader: ρ, λ of (8)-(9) |
 | `/map/targets` | Points2D | followers | commanded point p_j − ρ_c[cos λ_c, sin λ_c] (no label) |
@@ -158,6 +159,9 @@ _TABS = (
     ),
 )
 _NN_LEAVES = ("nn_u", "nn_r")  # views that start after the start-up transient
+# the vessels' names on the map: ahead of the bow, this many hull lengths from the centre
+# (on the hulls, issue 15's chips hid them, and the lines of sight crossed the leader's)
+_LABEL_AHEAD = 2.0
 _LEGEND_ROWS = 8  # the most series a view's legend shows (see _TABS)
 
 # the hull outline in the body frame, in units of (L, B) [forward, starboard]: stern
@@ -172,7 +176,7 @@ class RecorderConfig:
     """What a recording holds and how it is drawn."""
 
     rate_hz: float = 50.0  # decimation: the first sample of every 1/rate_hz s is kept
-    map_rate_hz: float = 10.0  # the same for the map: hulls, trails, LOS lines, points
+    map_rate_hz: float = 10.0  # the same for the map: hulls, names, trails, LOS lines, points
     hull_length_m: float = 1.255  # CyberShip II, L of shared/reference/vessel_model.md
     hull_beam_m: float = 0.29  # CyberShip II's beam (drawing only)
     viewer_port: int = 9876  # --spawn: the viewer's gRPC port on 127.0.0.1
@@ -213,6 +217,15 @@ def _decimate(t_s: FloatArray, rate_hz: float, last_tick: int | None) -> tuple[F
 def _to_map(ne: FloatArray) -> FloatArray:
     """NED (north, east) (..., 2) to map coordinates (east, −north), float32."""
     return np.stack((ne[..., 1], -ne[..., 0]), axis=-1).astype(np.float32)
+
+
+def _body_to_map(poses: FloatArray, body: FloatArray) -> FloatArray:
+    """(M, P, 2) map coordinates of points body (P, 2) [forward, starboard] (m) of the
+    hulls at poses (M, ≥3) [x, y, ψ] of their centres: p + R(ψ)[forward, starboard] of (1)."""
+    cos, sin = np.cos(poses[:, 2])[:, None], np.sin(poses[:, 2])[:, None]
+    north = poses[:, 0:1] + body[:, 0] * cos - body[:, 1] * sin
+    east = poses[:, 1:2] + body[:, 0] * sin + body[:, 1] * cos
+    return _to_map(np.stack((north, east), axis=-1))
 
 
 def _given(**values: FloatArray | None) -> dict[str, FloatArray]:
@@ -390,8 +403,12 @@ class FormationRecorder(Closable):
         for path, style in (
             (
                 "/map/hulls",
-                rr.LineStrips2D.from_fields(
-                    colors=self._colors, labels=self._labels, radii=[0.02], draw_order=30.0
+                rr.LineStrips2D.from_fields(colors=self._colors, radii=[0.02], draw_order=30.0),
+            ),
+            (
+                "/map/labels",
+                rr.Points2D.from_fields(
+                    colors=self._colors, labels=self._labels, radii=[0.0], draw_order=35.0
                 ),
             ),
             (
@@ -450,12 +467,10 @@ class FormationRecorder(Closable):
 
     def _hulls(self, poses: FloatArray) -> FloatArray:
         """(M, 6, 2) closed hull outlines in map coordinates, to scale (L × B), for poses
-        (M, ≥3) [x, y, ψ] of the hull's centre: p + R(ψ)[forward, starboard] of (1)."""
-        body = _HULL_OUTLINE * (self.config.hull_length_m, self.config.hull_beam_m)
-        cos, sin = np.cos(poses[:, 2])[:, None], np.sin(poses[:, 2])[:, None]
-        north = poses[:, 0:1] + body[:, 0] * cos - body[:, 1] * sin
-        east = poses[:, 1:2] + body[:, 0] * sin + body[:, 1] * cos
-        return _to_map(np.stack((north, east), axis=-1))
+        (M, ≥3) [x, y, ψ] of the hull's centre."""
+        return _body_to_map(
+            poses, _HULL_OUTLINE * (self.config.hull_length_m, self.config.hull_beam_m)
+        )
 
     def log_plant(
         self, t_s: FloatArray, states: FloatArray, tau: FloatArray, flush: bool = True
@@ -463,9 +478,9 @@ class FormationRecorder(Closable):
         """Log the simulator's truth for steps t_s (K,): states (K, N, 6) [x, y, ψ, u, v, r]
         and applied tau (K, N, 2), vessels in scenario order.
 
-        Hulls, trails, u, r, τ of every vessel; for every follower its LOS line and
+        Hulls, names, trails, u, r, τ of every vessel; for every follower its LOS line and
         commanded formation point, ρ and λ of (8)-(9) from the true positions, and ρ_c,
-        λ_c; the map (hulls, trails, LOS lines and points) at `map_rate_hz`, the series
+        λ_c; the map (hulls, names, trails, LOS lines and points) at `map_rate_hz`, the series
         at `rate_hz`. Call with consecutive chunks; each call ends with
         a flush (unless `flush` is False: a run logged at once), so a writer that is
         killed keeps everything its completed calls logged.
@@ -495,13 +510,19 @@ class FormationRecorder(Closable):
                 self._flush_file()
 
     def _log_map_rows(self, t: FloatArray, x: FloatArray) -> None:
-        """Hull outlines, trails, LOS lines and formation points of the rows the map
-        decimation kept."""
+        """Hull outlines, names, trails, LOS lines and formation points of the rows the
+        map decimation kept."""
         per_vessel = np.full(len(t), len(self._labels))
-        hulls = rr.LineStrips2D.columns(strips=self._hulls(x.reshape(-1, 6)))
+        poses = x.reshape(-1, 6)
+        hulls = rr.LineStrips2D.columns(strips=self._hulls(poses))
         self._send("/map/hulls", t, hulls.partition(per_vessel))
+        ahead = np.array([[_LABEL_AHEAD * self.config.hull_length_m, 0.0]])
+        labels_at = _body_to_map(poses, ahead).reshape(-1, 2)
+        labels = rr.Points2D.columns(positions=labels_at)
+        self._send("/map/labels", t, labels.partition(per_vessel))
         trails = _to_map(x[:, :, :2].reshape(-1, 2))
-        lo, hi = trails.min(axis=0), trails.max(axis=0)
+        drawn = np.concatenate((trails, labels_at))  # the map's frame takes in the names
+        lo, hi = drawn.min(axis=0), drawn.max(axis=0)
         if self._extent is not None:
             lo, hi = np.minimum(lo, self._extent[0]), np.maximum(hi, self._extent[1])
         self._extent = lo, hi
