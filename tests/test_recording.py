@@ -418,6 +418,39 @@ def series_colors(path: Path, entity: str) -> list[int]:
     raise AssertionError(f"no SeriesLines:colors on {entity}")
 
 
+def contrast(rgba: int, background: tuple[int, int, int]) -> float:
+    """WCAG contrast ratio of a packed 0xRRGGBBAA colour against an RGB background."""
+
+    def luminance(rgb: tuple[int, ...]) -> float:
+        c = np.array(rgb) / 255.0
+        linear = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+        return float(linear @ (0.2126, 0.7152, 0.0722))
+
+    ours = luminance(((rgba >> 24) & 255, (rgba >> 16) & 255, (rgba >> 8) & 255))
+    lighter, darker = sorted((ours, luminance(background)), reverse=True)
+    return (lighter + 0.05) / (darker + 0.05)
+
+
+def test_every_series_shows_on_the_light_and_the_dark_theme(tmp_path: Path) -> None:
+    """The web viewer on a light theme: ρ_c, λ_c (70 % white) and f_i (60 %) were
+    invisible on its white plots. Every series colour has a contrast of 1.5 or more
+    against white and against the dark theme's near-black."""
+    scenario = load_scenario("paper-line")
+    t, states, tau = straight_run(scenario, 11)
+    path = tmp_path / "formation.rrd"
+    with FormationRecorder(path, scenario, "themes") as recorder:
+        recorder.log_plant(t, states, tau)
+        f = len(scenario.followers)
+        recorder.log_followers(t, *np.zeros((6, len(t), f, 2)))
+        recorder.log_follower(1, t[-1], s_c=np.array([5.0, 0.5]))
+    colors = {e: series_colors(path, e) for e in series_names(path)}
+    assert "/series/rho/command_set/1" in colors
+    for entity, rgbas in colors.items():
+        for rgba in rgbas:
+            for background in ((255, 255, 255), (13, 13, 13)):
+                assert contrast(rgba, background) >= 1.5, (entity, hex(rgba), background)
+
+
 def test_more_than_eight_series_hide_the_legend_and_ten_vessels_get_ten_colours(
     tmp_path: Path,
 ) -> None:

@@ -89,17 +89,19 @@ _GREY: Rgb = (150, 150, 150)
 _WHITE: Rgb = (255, 255, 255)
 _DEG = float(np.degrees(1.0))  # λ is logged in degrees
 
-# per kind of series: (legend suffix, colour mixed into the vessel's, fraction mixed in)
+# per kind of series: (legend suffix, colour mixed into the vessel's, fraction mixed in);
+# the paler kinds are mixed with grey, not white, so that they show on the viewer's light
+# theme too (ρ_c and f_i at 60-70 % white were invisible on white)
 _KINDS: dict[str, tuple[str, Rgb, float]] = {
     "true": ("", _WHITE, 0.0),
-    "command": ("_c", _WHITE, 0.7),
+    "command": ("_c", _GREY, 0.6),
     "measured": (" measured", _GREY, 0.5),
     "filtered": ("_d", _WHITE, 0.35),
     "nn": ("", _WHITE, 0.0),
-    "f_true": (" (truth)", _WHITE, 0.6),
+    "f_true": (" (truth)", _GREY, 0.6),
     "error": ("", _WHITE, 0.0),
     "estimate": ("", _WHITE, 0.0),
-    "command_set": ("_c set", _WHITE, 0.5),
+    "command_set": ("_c set", _GREY, 0.3),
 }
 _DEGREES = ("lambda", "lambda_err")  # the entity subtrees logged in degrees
 
@@ -628,7 +630,7 @@ class FormationRecorder(Closable):
             if path not in self._styled:
                 row = self.scenario.index[vessel_id]
                 style = rr.Points2D.from_fields(
-                    colors=[_mix(self._colors[row], _WHITE, _KINDS["command_set"][2])],
+                    colors=[_mix(self._colors[row], *_KINDS["command_set"][1:])],
                     radii=[self.config.hull_beam_m / 2],
                     draw_order=25.0,
                 )
