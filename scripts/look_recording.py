@@ -10,9 +10,10 @@ Needs Chromium and Playwright (`apt-get install -y chromium`, `pip install -e '.
 Playwright drives the system's Chromium (its own browser download is not needed). The
 viewer (`rerun --serve-web`) binds 127.0.0.1 only, on free ports, and is stopped at the
 end. Writes DIR/tab1.png ... DIR/tabN.png (tab k active, in the tab bar's order; tab1 as
-the file opens) and prints each path. The tabs are found in the pixels of the tab bar at
-the top of the right-hand container: clusters of text separated by gaps of
-`_TAB_GAP_PX` or more.
+the file opens) and prints each path. The tabs are found in the pixels of the tab bar,
+right of the line between the map and the tabs: clusters of text separated by gaps of
+`_TAB_GAP_PX` or more (tabs behind the bar's overflow arrow, in a narrow window, are
+not reached).
 """
 
 from __future__ import annotations

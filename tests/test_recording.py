@@ -456,8 +456,7 @@ def test_more_than_eight_series_hide_the_legend_and_ten_vessels_get_ten_colours(
 ) -> None:
     """robust-v10 (10 vessels, 9 followers), looked at in the web viewer: legends of 10 and
     18 series were cut off and covered the plots, and the 10th vessel had the 1st's
-    colour. Every view of it hides its legend (the names show on hover); paper-line's
-    show theirs (see above)."""
+    colour. Every view of it hides its legend; paper-line's show theirs (see above)."""
     scenario = load_scenario("robust-v10")
     assert len(scenario.vessels) == 10
     t, states, tau = straight_run(scenario, 101)

@@ -120,7 +120,6 @@ _CONTROLLER = (
 # the time-series views, in tabs of two: (tab, ((entity subtree, kinds of series shown,
 # title), ...)): 8 series or fewer per view (4 followers), so that the legends fit; a view
 # of more (robust-v10: 18) hides its legend, which would be cut off and cover the plot
-# (the names show on hover)
 _TABS = (
     (
         "LOS ρ, λ",
