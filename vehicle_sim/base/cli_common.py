@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
+import select
 import signal
 import sys
 import threading
@@ -79,15 +81,46 @@ def output_dir(path: Path) -> Path:
     return path
 
 
+EXIT_STDOUT_CLOSED = 141  # 128 + SIGPIPE: what a shell reports of a command killed by SIGPIPE
+
+
+def _stdout_closed() -> bool:
+    """Whether stdout is a pipe whose reader has gone (its write end polls POLLERR), so
+    that a BrokenPipeError of another pipe (a child's) is not taken for it."""
+    if not hasattr(select, "poll"):
+        return True
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):
+        return False
+    poller = select.poll()
+    poller.register(fd, select.POLLOUT)
+    return any(events & select.POLLERR for _, events in poller.poll(0))
+
+
 def run_main(prog: str, main: Callable[[], int]) -> int:
     """Run `main`, turning user errors into one line and exit code 2.
 
     Ctrl-C (SIGINT) interrupts it even when it was started with SIGINT ignored (a
-    background job of a non-interactive shell inherits SIG_IGN, and Python keeps it)."""
+    background job of a non-interactive shell inherits SIG_IGN, and Python keeps it).
+    A reader of stdout that goes away (`asv-run ... | head -1`) ends the command with
+    exit code 141 and no traceback: stdout then points at os.devnull (the Python docs'
+    recipe, so that the flush at exit cannot fail again). What `main` had started to
+    write when its print failed is finished by its own `finally` blocks (asv-run's
+    writers, asv-sitl's merge)."""
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
-        return main()
+        code = main()
+        sys.stdout.flush()  # a reader that has gone shows here at the latest
+        return code
+    except BrokenPipeError:
+        if not _stdout_closed():
+            raise
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+        return EXIT_STDOUT_CLOSED
     except ConfigError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
