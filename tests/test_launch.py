@@ -82,7 +82,7 @@ def test_every_child_parses_what_the_launcher_builds(name: str) -> None:
     assert (sim.link_faults, sim.fault_seed) == (args.link_faults, args.fault_seed)
     assert sim.wait_armed != args.user_arms  # with --user-arms it runs the vessels disarmed
     assert sim.out == OUT and sim.recording_id == args.recording_id
-    assert sim.rrd == OUT / "sim.rrd"
+    assert sim.rrd == OUT / "sim.rrd" and sim.no_compact  # compacted as the parts merge
 
     for vessel in scenario.vessels:
         argv = launch.autopilot_argv(args, scenario, vessel.id, placement)

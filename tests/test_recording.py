@@ -156,8 +156,10 @@ def assert_recording(
         rate = 10 if entity in MAP_ENTITIES else 50
         last_s = np.floor(last_step_s * rate + 1e-6) / rate
         chunks, n, first, last = spans[entity]
-        rows = 2 * chunks if entity.endswith("/command") else round(last_s * rate) + 1
-        assert (n, first) == (rows, 0.0), f"{entity}: {spans[entity]}"
+        if entity.endswith("/command"):  # 2 rows a call, a chunk a call unless compacted
+            assert n % 2 == 0 and n >= 2 * chunks and first == 0.0, f"{entity}: {spans[entity]}"
+        else:
+            assert (n, first) == (round(last_s * rate) + 1, 0.0), f"{entity}: {spans[entity]}"
         assert last == pytest.approx(last_s, abs=1e-9), f"{entity}: {spans[entity]}"
     assert static_cell(path, "/map/hulls", "LineStrips2D:labels") == f"[{', '.join(labels)}]"
     assert static_cell(path, "/series/u", "SeriesLines:names") == f"[{', '.join(labels)}]"
@@ -454,6 +456,39 @@ def test_sim_sigterm_closes_recording(sitl_stack: SitlStack) -> None:
     assert verified(path)
     steps = json.loads((sitl_stack.out / "sim_status.json").read_text())["steps"]
     assert_recording(path, PLANT_ENTITIES, (steps - 1) * 0.01)
+
+
+@pytest.mark.e2e
+def test_standalone_sim_compacts_its_recording(sitl_stack: SitlStack) -> None:
+    """asv-sim alone (no autopilots: real time, a chunk per entity every wall second)
+    compacts its formation.rrd when the run ends: one chunk per entity, every row kept;
+    with --no-compact (as asv-sitl starts it, merging the parts itself) the chunks stay
+    as they were written."""
+    ports = port_plan(10)  # two simulators of 5 vessels
+    out, raw_out = sitl_stack.out, sitl_stack.out / "raw"
+    quick = ["--connect-timeout", "0.5"]
+    sims = [
+        sitl_stack.start_sim(ports.sim_base, 3.0, extra=quick),
+        sitl_stack.start_sim(
+            ports.sim_base + 5, 3.0, extra=[*quick, "--out", raw_out, "--no-compact"], name="raw"
+        ),
+    ]
+    for sim in sims:
+        sim.wait_line("DONE", 120.0)
+        assert sim.popen.wait(60) == 0, sim.log_text()[-2000:]
+    compacted, raw = out / "formation.rrd", raw_out / "formation.rrd"
+    assert "recording: formation.rrd: compacted" in sims[0].log_text()
+    assert "compacted" not in sims[1].log_text()
+    assert not list(out.glob("*.merging.rrd"))
+    for path in (compacted, raw):
+        assert verified(path)
+        assert_recording(path, PLANT_ENTITIES, 3.0)
+    raw_spans, spans = timelines(raw), timelines(compacted)
+    for entity in PLANT_ENTITIES:
+        assert raw_spans[entity][0] >= 2, (entity, raw_spans[entity])  # a chunk a wall second
+        assert spans[entity][0] == 1, (entity, spans[entity])
+        assert spans[entity][1:] == raw_spans[entity][1:] or entity.endswith("/command")
+    assert len(blueprints(compacted)) == 1 and recording_names(compacted) == ["paper-line"]
 
 
 @contextlib.contextmanager

@@ -255,6 +255,11 @@ def test_merge_recordings(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> No
         assert sim_chunks[entity][0] == 100 and merged[entity][0] == 1, entity
         assert merged[entity][1:] == sim_chunks[entity][1:], entity  # every row kept
 
+    _plant_part(sim, "alone", steps=1000, chunk=10)  # a standalone asv-sim's, in place
+    assert merge_recordings([sim], sim) == MergeResult(True, "sim.rrd: compacted")
+    assert verified(sim) and not list(tmp_path.glob("*.merging.rrd"))
+    assert all(timelines(sim)[entity][0] == 1 for entity in PLANT_ENTITIES)
+
     _plant_part(sim, "cut")
     _telemetry_part(gcs, "cut")
     size = sim.stat().st_size

@@ -33,17 +33,23 @@ def add_recording_options(p: argparse.ArgumentParser) -> None:
     )
 
 
+def rrd_path(args: argparse.Namespace, out: Path) -> Path | None:
+    """The file the options of `add_recording_options` ask for: --rrd, default
+    out/formation.rrd; None with --no-rrd."""
+    return None if args.no_rrd else args.rrd or out / RRD_NAME
+
+
 def recorder_from_args(
     args: argparse.Namespace, scenario: Scenario, out: Path
 ) -> FormationRecorder | None:
     """The recorder that the options of `add_recording_options` ask for, writing
-    --rrd (default out/formation.rrd); None with --no-rrd and no --spawn."""
+    `rrd_path`; None with --no-rrd and no --spawn."""
     if args.no_rrd and not args.spawn:
         return None
     from vehicle_sim.output.recording import FormationRecorder  # rerun: only when recording
 
     return FormationRecorder(
-        None if args.no_rrd else args.rrd or out / RRD_NAME,
+        rrd_path(args, out),
         scenario,
         args.recording_id or str(uuid.uuid4()),
         spawn=args.spawn,

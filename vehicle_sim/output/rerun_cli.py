@@ -1,5 +1,6 @@
 """The `rerun` command-line tool (it comes with rerun-sdk), used without importing rerun:
-the SITL launcher merges the recordings of its processes with it.
+the SITL launcher merges the recordings of its processes with it, a standalone simulator
+compacts its own.
 
 Several processes record one run under one recording id, each into its own file with
 its own entity paths (the simulator the plant, the ground station the followers'
@@ -66,7 +67,8 @@ def merge_recordings(
 ) -> MergeResult:
     """Merge those of `parts` that exist into `out`, compacted (`rerun rrd optimize
     --continue-on-error`: merged, with its chunks compacted; written next to it, then
-    renamed: `out` is never half written).
+    renamed: `out` is never half written). `out` may be one of the parts (`[out]`: the
+    file compacted in place, as `asv-sim` does with its own).
 
     Parts that pass `rerun rrd verify` are deleted once `out` verifies. A part that does
     not (its writer was killed: no footer) is merged as far as it can be read, and every
@@ -81,20 +83,23 @@ def merge_recordings(
     broken = [p for p in existing if _rrd(exe, ["verify", str(p)], timeout_s)[0] != 0]
     tmp = out.with_name(f"{out.stem}.merging{out.suffix}")
     names = ", ".join(p.name for p in existing)
-    code, last = _rrd(
-        exe, ["optimize", "--continue-on-error", *map(str, existing), "-o", str(tmp)], timeout_s
-    )
-    if code == 0 and _rrd(exe, ["verify", str(tmp)], timeout_s)[0] != 0:
-        code, last = 1, f"the merged file {tmp.name} does not verify"
+    try:
+        code, last = _rrd(
+            exe, ["optimize", "--continue-on-error", *map(str, existing), "-o", str(tmp)], timeout_s
+        )
+        if code == 0 and _rrd(exe, ["verify", str(tmp)], timeout_s)[0] != 0:
+            code, last = 1, f"the merged file {tmp.name} does not verify"
+    except BaseException:  # Ctrl-C: no half-written file left beside `out`
+        tmp.unlink(missing_ok=True)
+        raise
     if code != 0:
         tmp.unlink(missing_ok=True)
         return MergeResult(False, f"rerun rrd optimize failed ({last}): {names} kept")
     tmp.replace(out)
-    if broken:
-        bad = ", ".join(p.name for p in broken)
-        return MergeResult(
-            True, f"{out.name}: merged from {names}; {bad} incomplete (writer killed?), kept"
-        )
+    merged = "compacted" if existing == [out] else f"merged from {names}"
+    if bad := ", ".join(p.name for p in broken if p != out):  # `out` itself is replaced
+        return MergeResult(True, f"{out.name}: {merged}; {bad} incomplete (writer killed?), kept")
     for p in existing:
-        p.unlink()
-    return MergeResult(True, f"{out.name}: merged from {names}")
+        if p != out:
+            p.unlink()
+    return MergeResult(True, f"{out.name}: {merged}")

@@ -395,6 +395,8 @@ def sim_argv(args: argparse.Namespace, out: Path, placement: Placement) -> list[
         *([] if args.user_arms else ["--wait-armed"]),
         "--rrd",
         str(out / RRD_PARTS[0]),
+        # on one host asv-sitl compacts the parts as it merges them; on several, nobody does
+        *(["--no-compact"] if placement.on_one_host else []),
         "--recording-id",
         args.recording_id,
         "--link-faults",

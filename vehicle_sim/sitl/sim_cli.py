@@ -23,7 +23,12 @@ from vehicle_sim.base.cli_common import (
     spin_seconds,
 )
 from vehicle_sim.base.udp import LOOPBACK, check_local_address
-from vehicle_sim.output.recording_options import add_recording_options, recorder_from_args
+from vehicle_sim.output.recording_options import (
+    add_recording_options,
+    recorder_from_args,
+    rrd_path,
+)
+from vehicle_sim.output.rerun_cli import merge_recordings
 from vehicle_sim.output.run_output import TrajectoryWriter
 from vehicle_sim.plant.dynamics import Dynamics
 from vehicle_sim.plant.model import uncertain_dynamics
@@ -86,6 +91,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--fault-seed", type=int, default=0, help="seed of the injected faults (0)")
     p.add_argument("--out", type=Path, default=Path("runs/sim"), help="directory for outputs")
     add_recording_options(p)
+    p.add_argument(
+        "--no-compact",
+        action="store_true",
+        help="leave the recording as written, a chunk per entity every wall second (asv-sitl "
+        "merges and compacts the parts itself); default: compacted when the run ends",
+    )
     return p
 
 
@@ -111,6 +122,17 @@ def _log_f_true(
         have = np.isfinite(f).all(axis=1)
         if have.any():
             recorder.log_follower(v.id, t_s[have], f_true=f[have])
+
+
+def _compact(path: Path) -> None:
+    """The recording compacted in place (`rerun rrd optimize`, as asv-sitl merges): the
+    simulator sends a chunk per entity every wall second; a failure costs a warning and
+    leaves the file as written."""
+    result = merge_recordings([path], path)
+    if result.ok:
+        print(f"recording: {result.text}", file=sys.stderr, flush=True)
+    else:
+        print(f"asv-sim: warning: {path}: {result.text}", file=sys.stderr, flush=True)
 
 
 def _main(argv: list[str] | None) -> int:
@@ -159,6 +181,8 @@ def _main(argv: list[str] | None) -> int:
         trajectories.close()
         if recorder is not None:
             recorder.close()  # SIGTERM and Ctrl-C too: the file gets its footer
+    if (path := rrd_path(args, out)) is not None and not args.no_compact:
+        _compact(path)
     status = {
         "steps": len(result.t_s),
         "planned_steps": sim.steps,
