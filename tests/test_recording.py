@@ -172,19 +172,42 @@ def assert_recording(
 
 
 def blueprints(path: Path) -> list[dict[str, dict[str, list]]]:
-    """Every blueprint store of the file: entity path -> component -> the column's values
-    (`rerun.chunk.RrdReader`)."""
+    """Every blueprint store of the file: entity path -> component -> its latest value on
+    the store's `blueprint` timeline, as a column of one row (the latest is what the
+    viewer shows: a file gets its blueprint when it opens and again when it closes, rows
+    of one store, in one chunk each or compacted into one) (`rerun.chunk.RrdReader`)."""
     reader = rrc.RrdReader(path)
     found = []
     for entry in reader.blueprints():
-        parts: dict[str, dict[str, list]] = {}
+        latest: dict[str, dict[str, tuple[int, pa.Array]]] = {}
         for chunk in reader.store(store=entry).stream():
             batch = chunk.to_record_batch()
-            parts[chunk.entity_path] = {
-                name: batch.column(name) for name in batch.schema.names if ":" in name
-            }
-        found.append(parts)
+            times = batch.column("blueprint").to_pylist()
+            parts = latest.setdefault(chunk.entity_path, {})
+            for name in (n for n in batch.schema.names if ":" in n):
+                column = batch.column(name)
+                for row, t in enumerate(times):
+                    if column[row].is_valid and t >= parts.get(name, (-1, None))[0]:
+                        parts[name] = (t, column.slice(row, 1))
+        found.append({e: {n: col for n, (_, col) in c.items()} for e, c in latest.items()})
     return found
+
+
+def blueprint_rows(path: Path) -> list[int]:
+    """Per blueprint store, how many times its layout was sent (rows of `/viewport`)."""
+    reader = rrc.RrdReader(path)
+    return [
+        sum(c.num_rows for c in reader.store(store=entry).stream() if c.entity_path == "/viewport")
+        for entry in reader.blueprints()
+    ]
+
+
+def activated_blueprints(path: Path) -> set[str]:
+    """The blueprint ids of the file's BlueprintActivationCommands (`rerun rrd print`)."""
+    out = rrd("print", path).stdout
+    return set(
+        re.findall(r"BlueprintActivationCommand\(StoreId\(Blueprint, \"[^\"]*\", \"([^\"]*)\"", out)
+    )
 
 
 def _boundary(union: pa.Array) -> tuple[str, int | None]:
@@ -331,6 +354,8 @@ def test_blueprint_whole_run_legends_and_map_frame(tmp_path: Path) -> None:
             t, *np.zeros((4, len(t), f, 2)), s_e=np.zeros((len(t), f, 2)), varrho_hat=None
         )
     (blueprint,) = blueprints(path)
+    assert blueprint_rows(path) == [2]  # sent when it opened and again, framed on the run
+    assert len(activated_blueprints(path)) == 1
     assert recording_names(path) == ["paper-line"]
     names = series_names(path)
     views = time_series_views(blueprint)
@@ -440,6 +465,58 @@ def test_killed_writer_is_repaired_by_merge(tmp_path: Path) -> None:
     assert merge.returncode == 0, merge.stderr[-2000:]
     assert verified(fixed)
     assert_recording(fixed, PLANT_ENTITIES, 2.99)  # everything up to the cut
+
+
+def _repaired(raw: Path, fixed: Path) -> dict[str, tuple[int, int, float, float]]:
+    """timelines() of `raw` (a file still being written, or whose writer was killed: no
+    footer) as far as it can be read (`rerun rrd merge --continue-on-error`)."""
+    merge = rrd("merge", "--continue-on-error", raw, "-o", fixed)
+    assert merge.returncode == 0, merge.stderr[-2000:]
+    return timelines(fixed)
+
+
+@pytest.mark.e2e
+def test_killed_sim_leaves_a_blueprint_and_what_it_flushed(sitl_stack: SitlStack) -> None:
+    """asv-sim SIGKILLed mid-run (real time, no autopilots: a chunk per entity flushed
+    every wall second): the file has its blueprint, the one sent when it opened, the map
+    framed on the start poses; and every row that had reached the file while it ran (a
+    snapshot taken after two flushes), each entity's rows without a gap from t = 0."""
+    scenario = load_scenario("paper-line")
+    raw = sitl_stack.out / "killed.rrd"
+    extra = ["--connect-timeout", "0.5", "--rrd", raw]
+    sim = sitl_stack.start_sim(port_plan(5).sim_base, 100.0, extra=extra)
+    sim.wait_line("READY", 120.0)
+    snapshot, fixed = sitl_stack.out / "snapshot.rrd", sitl_stack.out / "fixed.rrd"
+    deadline = time.monotonic() + 120.0
+    while True:  # until the file shows a second chunk of the plant's series: two flushes
+        assert sim.alive() and time.monotonic() < deadline, sim.log_text()[-2000:]
+        if raw.is_file():
+            shutil.copyfile(raw, snapshot)
+            seen = _repaired(snapshot, fixed)
+            if seen.get("/series/u", (0,))[0] >= 2:
+                break
+        time.sleep(0.2)
+    os.kill(sim.pid, signal.SIGKILL)
+    assert sim.popen.wait(30) == -signal.SIGKILL
+    assert not verified(raw)  # no footer
+    spans = _repaired(raw, fixed)
+    for entity in PLANT_ENTITIES:
+        chunks, rows, first, last = spans[entity]
+        assert first == 0.0 and chunks >= seen[entity][0] and rows >= seen[entity][1], entity
+        assert last >= seen[entity][3], (entity, spans[entity], seen[entity])
+        if not entity.endswith("/command"):  # every row from 0 to the last, at its rate
+            rate = 10 if entity in MAP_ENTITIES else 50
+            assert rows == round(last * rate) + 1, (entity, spans[entity])
+    (blueprint,) = blueprints(fixed)
+    assert blueprint_rows(fixed) == [1]  # the start's only: it never closed
+    assert len(time_series_views(blueprint)) == 14
+    (x_lo, x_hi), (y_lo, y_hi) = map_bounds(blueprint)
+    start = scenario.initial_states()
+    east, minus_north = start[:, 1], -start[:, 0]
+    margin = 2 * RecorderConfig().hull_length_m
+    assert x_lo <= east.min() - margin and x_hi >= east.max() + margin
+    assert y_lo <= minus_north.min() - margin and y_hi >= minus_north.max() + margin
+    assert recording_names(fixed) == ["paper-line"]
 
 
 @pytest.mark.e2e

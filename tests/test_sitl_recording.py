@@ -26,7 +26,9 @@ from sitl_helpers import (
 from test_recording import (
     PLANT_ENTITIES,
     _seconds,
+    activated_blueprints,
     archetypes,
+    blueprint_rows,
     blueprints,
     recording_names,
     rrd,
@@ -248,6 +250,7 @@ def test_merge_recordings(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> No
     assert verified(out)
     assert recording_stores(out) == ["merged"]
     assert len(blueprints(out)) == 1 and recording_names(out) == ["paper-line"]
+    assert blueprint_rows(out) == [2] and len(activated_blueprints(out)) == 1
     found = archetypes(out)
     assert set(PLANT_ENTITIES) | {f"{e}/1" for e in TELEMETRY} <= set(found)
     merged = timelines(out)

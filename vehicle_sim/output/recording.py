@@ -3,9 +3,12 @@
 The only module of the project that imports rerun. A `FormationRecorder` sends
 columns (`send_columns`: one call per entity per chunk of steps, never one per
 step) on the simulated-time timeline `sim_time`, decimated to `RecorderConfig.rate_hz`
-(50 Hz: every second step at dt = 0.01 s; the map's geometry at 10 Hz), and, when it
-closes, a blueprint that lays the views out: the formation map on the left, framed on
-everything the run drew, time series by quantity on the right, each over the whole run.
+(50 Hz: every second step at dt = 0.01 s; the map's geometry at 10 Hz), and a blueprint
+that lays the views out: the formation map on the left, time series by quantity on the
+right, each over the whole run. The file gets it twice, as one blueprint: when it opens
+(the map framed on the scenario's start poses and waypoints: a writer killed later still
+leaves a laid-out file) and when it closes (framed on everything the run drew), which
+the viewer shows.
 
 Every entity holds one quantity, with one instance per vessel (scenario order) or
 per follower, named in the legend and labelled on the map: few entities, so few
@@ -49,6 +52,7 @@ import contextlib
 import logging
 import subprocess
 import time
+import uuid
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,12 +60,14 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+import rerun_bindings
 
 from vehicle_sim.base.arrays import FloatArray, IntArray
 from vehicle_sim.base.closable import Closable
 from vehicle_sim.base.errors import ConfigError
 from vehicle_sim.output.viewer import VIEWER_HOST, ensure_viewer
 from vehicle_sim.plant.los import formation_point, los_measurement
+from vehicle_sim.plant.paths import WaypointPath
 from vehicle_sim.plant.scenario import Scenario
 
 log = logging.getLogger("asv-recording")
@@ -220,6 +226,57 @@ def _mix(color: Rgb, other: Rgb, fraction: float) -> Rgb:
     return (r, g, b)
 
 
+def _known_at_start(scenario: Scenario) -> tuple[FloatArray, FloatArray]:
+    """(lo, hi) in map coordinates of what the scenario says before a step is taken: the
+    start poses and the waypoints of the leaders' waypoint paths (the other paths' extent
+    depends on the run's duration)."""
+    points = [(v.north_m, v.east_m) for v in scenario.vessels]
+    points += [
+        w for v in scenario.leaders if isinstance(v.path, WaypointPath) for w in v.path.waypoints_ne
+    ]
+    mapped = _to_map(np.array(points, dtype=np.float64))
+    return mapped.min(axis=0), mapped.max(axis=0)
+
+
+class _BlueprintStore:
+    """One blueprint store (one blueprint id) for the blueprints a file gets: each one
+    sent is a later row on the store's `blueprint` timeline, its views and containers
+    given the same ids as the one before (numbered in tree order), so the last one
+    replaces the earlier ones entity by entity and the viewer, which takes the latest,
+    shows it; the file (also merged, also compacted) holds one blueprint, activated.
+    (`RecordingStream.send_blueprint` makes a new store with every call: two blueprints,
+    both active. The store is made as rerun-sdk 0.47's `send_blueprint` makes its own.)"""
+
+    def __init__(self, application_id: str) -> None:
+        native = rerun_bindings.new_blueprint(
+            application_id=application_id,
+            make_default=False,
+            make_thread_default=False,
+            default_enabled=True,
+        )
+        self._stream = rr.RecordingStream._from_native(native)
+        self._memory = self._stream.memory_recording()  # drained into the file at each send
+        self._sent = 0
+
+    def send(self, blueprint: rrb.Blueprint, to: rr.RecordingStream) -> None:
+        """Send `blueprint` to `to`, active and default."""
+        _number_ids(blueprint.root_container)
+        self._stream.set_time("blueprint", sequence=self._sent)
+        blueprint._log_to_stream(self._stream)
+        rerun_bindings.send_blueprint(self._memory.storage, True, True, recording=to.to_native())
+        self._sent += 1
+
+
+def _number_ids(part: rrb.Container | rrb.View, start: int = 1) -> int:
+    """Give `part` and everything in it ids numbered in tree order from `start`; the
+    next free number."""
+    part.id = uuid.UUID(int=start)
+    start += 1
+    for sub in part.contents if isinstance(part, rrb.Container) else ():
+        start = _number_ids(sub, start)
+    return start
+
+
 class FormationRecorder(Closable):
     """Writes one run's recording to `path` (None: no file) and, with `spawn`, streams
     it to a Rerun viewer on 127.0.0.1 (the one listening on `config.viewer_port`, or a
@@ -258,16 +315,20 @@ class FormationRecorder(Closable):
         self._styled: set[str] = set()
         self._closed = False
         self._primary = primary
-        self._extent: tuple[FloatArray, FloatArray] | None = None  # map coordinates (lo, hi)
+        # map coordinates (lo, hi) of everything known to be on the map so far
+        self._extent: tuple[FloatArray, FloatArray] = _known_at_start(scenario)
         self.busy_s = 0.0  # wall time spent in log_plant, log_follower, flush and close
         # the file and the viewer get a stream each (same recording id): a viewer that is
         # closed or never came up costs a warning, never the file
         self._file: rr.RecordingStream | None = None
         self._viewer: rr.RecordingStream | None = None
         self._viewer_proc: subprocess.Popen[bytes] | None = None
-        if path is not None:  # its blueprint at close, framed on the whole run
+        self._blueprints = _BlueprintStore(self.config.application_id) if primary else None
+        if path is not None:
             self._file = self._stream(recording_id)
             self._file.save(path)
+            if self._blueprints is not None:  # framed on the start; again at close, on the run
+                self._blueprints.send(self.blueprint(), self._file)
         if spawn:
             try:
                 self._viewer_proc = ensure_viewer(
@@ -343,12 +404,11 @@ class FormationRecorder(Closable):
             rrb.TimePanel(timeline=TIMELINE),
         )
 
-    def _map_bounds(self) -> rrb.VisualBounds2D | None:
-        """The map's frame: every position logged so far (None: none yet), with a margin
-        of `map_margin` of its size (at least two hull lengths), its narrower side widened
-        to `map_min_aspect` of the longer (a straight run is a long thin strip)."""
-        if self._extent is None:
-            return None
+    def _map_bounds(self) -> rrb.VisualBounds2D:
+        """The map's frame: every position logged so far and what the scenario gives
+        (`_known_at_start`), with a margin of `map_margin` of its size (at least two hull
+        lengths), its narrower side widened to `map_min_aspect` of the longer (a straight
+        run is a long thin strip)."""
         lo, hi = self._extent
         span = hi - lo
         margin = max(self.config.map_margin * float(span.max()), 2 * self.config.hull_length_m)
@@ -482,9 +542,7 @@ class FormationRecorder(Closable):
         self._send("/map/hulls", t, hulls.partition(per_vessel))
         trails = _to_map(x[:, :, :2].reshape(-1, 2))
         lo, hi = trails.min(axis=0), trails.max(axis=0)
-        if self._extent is not None:
-            lo, hi = np.minimum(lo, self._extent[0]), np.maximum(hi, self._extent[1])
-        self._extent = lo, hi
+        self._extent = np.minimum(lo, self._extent[0]), np.maximum(hi, self._extent[1])
         self._send("/map/trails", t, rr.Points2D.columns(positions=trails).partition(per_vessel))
         if not self._follower_ids:
             return
@@ -663,8 +721,8 @@ class FormationRecorder(Closable):
         self._closed = True
         with self._busy():
             if self._file is not None:
-                if self._primary:
-                    self._file.send_blueprint(self.blueprint())
+                if self._blueprints is not None:
+                    self._blueprints.send(self.blueprint(), self._file)
                 self._file.flush()
                 self._file.disconnect()
             if self._viewer is not None:
