@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from autopilot.bus import ZENOH_PORT_BASE, BusConfig, FleetBus
+from autopilot.fleet import compile_kernels
 from autopilot.gains import add_gains_option, gains_by_name
 from autopilot.geo import GeoOrigin
 from autopilot.link import GroundLink, SimulatorLink
@@ -117,6 +118,13 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--fault-seed", type=int, default=0, help="seed of the injected faults (0)")
     p.add_argument("--origin-lat", type=finite_float, default=GeoOrigin().latitude_deg)
     p.add_argument("--origin-lon", type=finite_float, default=GeoOrigin().longitude_deg)
+    p.add_argument(
+        "--compile-only",
+        action="store_true",
+        help="compile (or load from numba's cache) the kernels of every vessel's autopilot of "
+        "the scenario and exit, binding nothing: asv-sitl does it once before it starts the "
+        "autopilots",
+    )
     return p
 
 
@@ -143,6 +151,9 @@ def _main(argv: list[str] | None) -> int:
     scenario = scenario_from_args(args)
     if args.id not in scenario.index:
         raise ConfigError(f"vessel {args.id} is not in scenario {scenario.name}")
+    if args.compile_only:
+        compile_kernels(scenario, gains_by_name(args.gains), args.dt)
+        return 0
     index = scenario.index[args.id]
     spec = scenario.vessel(args.id)
 

@@ -335,3 +335,17 @@ class FleetControl:
                     for r in rows
                 ]
         return FleetStep(tau=tau, followers=out, s=s, s_d=s_d)
+
+
+def vessel_control(scenario: Scenario, vessel_id: int, gains: FormationGains) -> FleetControl:
+    """The controller of one vessel's autopilot (`VesselAutopilot`): a fleet of that vessel."""
+    return FleetControl(scenario, (scenario.vessel(vessel_id),), gains)
+
+
+def compile_kernels(scenario: Scenario, gains: FormationGains, dt_s: float) -> None:
+    """Compile (or load from numba's cache) the kernels of every vessel's autopilot of the
+    scenario, each `vessel_control` warmed up as its autopilot does: a SITL stack does it
+    once (`asv-autopilot --compile-only`) before it starts its autopilots, which then load
+    the cache instead of compiling the same kernels side by side."""
+    for v in scenario.vessels:
+        vessel_control(scenario, v.id, gains).warm_up(dt_s)

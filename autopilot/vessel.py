@@ -40,7 +40,7 @@ from typing import Protocol
 import numpy as np
 
 from autopilot.bus import HELLO_TIME_USEC, LeaderSample
-from autopilot.fleet import FleetControl, FleetStep
+from autopilot.fleet import FleetStep, vessel_control
 from autopilot.gains import FormationGains
 from autopilot.geo import GeoOrigin
 from autopilot.mission import MissionItem, MissionProtocol, MissionResult, Partner
@@ -160,7 +160,7 @@ class VesselAutopilot:
         self.link = link
         self.bus = bus
         self.ground = ground
-        self.fleet = FleetControl(scenario, (self.spec,), gains)
+        self.fleet = vessel_control(scenario, vessel_id, gains)
         self.fleet.warm_up(config.dt_s)  # before the first HEARTBEAT: step 0 must be fast
         self.settings = VesselSettings(
             system_id=vessel_id,

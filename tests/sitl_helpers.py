@@ -30,7 +30,7 @@ try:
 except ImportError:  # not a dependency of the project: fall back on pgrep
     psutil = None
 
-from autopilot.fleet import FleetControl
+from autopilot.fleet import compile_kernels
 from autopilot.gains import gains_by_name
 from vehicle_sim.output.metrics import position_errors
 from vehicle_sim.output.run_output import read_trajectories_csv
@@ -423,16 +423,7 @@ def warm_jit_cache() -> None:
     scenario = load_scenario("paper-line")
     gains = gains_by_name("default")
     inprocess.run(scenario, gains, 0.05, 0.01)
-    x = scenario.initial_states()
-    for spec in scenario.vessels:  # as autopilot.vessel calls them: one vessel each
-        fleet = FleetControl(scenario, (spec,), gains)
-        row = scenario.index[spec.id]
-        own = np.array(x[row])[None, :]
-        if spec.leader is None:
-            fleet.step(own, np.zeros((0, 2)), 0.01)
-        else:
-            leader = x[scenario.index[spec.leader]]
-            fleet.step(own, np.array([[leader[0], leader[1]]]), 0.01)
+    compile_kernels(scenario, gains, 0.01)  # as asv-sitl does before its autopilots start
 
 
 @dataclass

@@ -112,6 +112,11 @@ def test_every_child_parses_what_the_launcher_builds(name: str) -> None:
         assert ap.signing_key == key
         assert not ap.armed_at_start  # the ground station arms the fleet
 
+    kernels = autopilot_cli.parser().parse_args(launch.kernels_argv(args, scenario, placement))
+    assert kernels.compile_only and not ap.compile_only
+    assert (kernels.scenario, kernels.dt, kernels.gains) == (args.scenario, args.dt, args.gains)
+    assert kernels.controller == args.controller
+
     gcs = gcs_cli.parser().parse_args(launch.gcs_argv(args, scenario, OUT, placement))
     assert gcs.listen == ("127.0.0.1", args.gcs_port)
     assert gcs.headless != args.gcs

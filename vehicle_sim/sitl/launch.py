@@ -11,6 +11,7 @@ simulator's and the ground station's recordings of the run.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shlex
@@ -352,6 +353,18 @@ def _wait_ready(stack: Stack, name: str, proc: subprocess.Popen[str]) -> None:
         event.clear()
 
 
+def _wait_exit(stack: Stack, name: str, proc: subprocess.Popen[str]) -> None:
+    """Wait until proc has ended (a child that fails, this one or another, is an error)."""
+    deadline = time.monotonic() + READY_TIMEOUT_S
+    while proc.poll() is None and not stack.failed():
+        if time.monotonic() > deadline:
+            raise ConfigError(f"{name} did not finish in {READY_TIMEOUT_S:g} s")
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.wait(0.1)
+    if failure := stack.failed():
+        raise ConfigError(f"{failure[0]} failed to start: {failure[1]}")
+
+
 def gcs_argv(
     args: argparse.Namespace, scenario: Scenario, out: Path, placement: Placement
 ) -> list[str]:
@@ -408,6 +421,12 @@ def sim_argv(args: argparse.Namespace, out: Path, placement: Placement) -> list[
         str(args.spin_ms),
         *(["--spawn"] if args.spawn else []),
     ]
+
+
+def kernels_argv(args: argparse.Namespace, scenario: Scenario, placement: Placement) -> list[str]:
+    """The one asv-autopilot that compiles (or loads) every autopilot's numba kernels
+    before the autopilots start (`--compile-only`): the first vessel's arguments."""
+    return [*autopilot_argv(args, scenario, scenario.vessels[0].id, placement), "--compile-only"]
 
 
 def router_argv(placement: Placement) -> list[str]:
@@ -560,7 +579,12 @@ def _start_fleet(
 ) -> tuple[subprocess.Popen[str], dict[int, list[str]]]:
     """The simulator and the headless ground station (both ready: they start side by side,
     so that neither waits for the other's imports), the router if there is one (ready),
-    one autopilot per vessel; the simulator's process and each vessel's autopilot arguments."""
+    the autopilots' numba kernels compiled once (beside them: `kernels_argv`), then one
+    autopilot per vessel, which load them from the cache (five compiling the same kernels
+    at once took minutes of CPU on two cores); the simulator's process and each vessel's
+    autopilot arguments."""
+    kernels_args = kernels_argv(args, scenario, placement)
+    kernels = stack.start("kernels", PROGRAMS["autopilot"][1], kernels_args)
     sim_args = sim_argv(args, out, placement)
     sim = stack.start("sim", PROGRAMS["sim"][1], sim_args, pipe_stdout=True)
     if not args.gcs:
@@ -570,6 +594,7 @@ def _start_fleet(
         router_args = router_argv(placement)
         router = stack.start("router", PROGRAMS["router"][1], router_args, pipe_stdout=True)
         _wait_ready(stack, "router", router)
+    _wait_exit(stack, "kernels", kernels)
     autopilots = {v.id: autopilot_argv(args, scenario, v.id, placement) for v in scenario.vessels}
     for vid, argv in autopilots.items():
         stack.start(f"autopilot-{vid}", PROGRAMS["autopilot"][1], argv)
@@ -712,8 +737,18 @@ def _run(
     process_faults: list[ProcessFault],
     placement: Placement,
 ) -> int:
-    gcs = _start_gcs(args, scenario, out, stack, placement)
-    sim, autopilot_args = _start_fleet(args, scenario, out, stack, placement, gcs)
+    starting = SlowNotice(
+        f"starting the simulator and {len(scenario.vessels)} autopilots and arming them (a "
+        "first run compiles the numba kernels, once for all autopilots: about 20 s idle, "
+        "minutes on a busy machine; later runs start in seconds)",
+        after_s=5.0,
+    )
+    try:
+        gcs = _start_gcs(args, scenario, out, stack, placement)
+        sim, autopilot_args = _start_fleet(args, scenario, out, stack, placement, gcs)
+    except BaseException:  # a child that failed to start, or Ctrl-C: no notice after it
+        starting.done("stopped")
+        raise
     schedule = FaultSchedule(process_faults, stack, autopilot_args)
     steps = round(args.duration / args.dt) + 1
     bar = tqdm(
@@ -724,12 +759,6 @@ def _run(
         file=sys.stderr,
     )
     shown = 0
-    starting = SlowNotice(
-        f"starting {len(scenario.vessels)} autopilots and arming them (a first run compiles "
-        "their numba kernels: about 20 s idle, minutes on a busy machine; later runs start "
-        "in seconds)",
-        after_s=5.0,
-    )
     interrupted = False
     try:
         while sim.poll() is None:
