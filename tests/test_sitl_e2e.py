@@ -118,23 +118,31 @@ def test_launcher_lockstep_matches_inprocess_runner(tmp_path, record_property):
         )
 
 
-# A cold start compiles the kernels in every process at once: about 20 s idle, 6.5 min
-# measured at load average 20-40 (scripts/load.py beside other work). A bound only.
+# A cold start compiles the kernels (the simulator's, and the autopilots' once, beside
+# it): about 20 s idle, 6.5 min measured at load average 20-40 (scripts/load.py beside
+# other work) when every autopilot compiled its own. A bound only.
 COLD_START_TIMEOUT_S = 1200.0
 
 
 @pytest.mark.timeout(COLD_START_TIMEOUT_S + 300)
 def test_cold_start_lockstep_matches_inprocess_runner(tmp_path):
-    """A fresh install (CI's first run) has no compiled-kernel cache: each autopilot's
-    first control step then compiles for seconds. In lockstep that must not change the
-    result: the run still agrees with the in-process runner."""
+    """A fresh install (CI's first run) has no compiled-kernel cache: the launcher has the
+    autopilots' kernels compiled once (its `kernels` child) before it starts them, and
+    every autopilot then loads them from the cache, compiling nothing (numba's cache log:
+    NUMBA_DEBUG_CACHE). In lockstep the compile must not change the result: the run
+    still agrees with the in-process runner."""
     duration = 2.0
     ports = port_plan(N)
     out = tmp_path / "run"
-    env = {**ENV, "NUMBA_CACHE_DIR": str(tmp_path / "empty-jit-cache")}
+    env = {**ENV, "NUMBA_CACHE_DIR": str(tmp_path / "empty-jit-cache"), "NUMBA_DEBUG_CACHE": "1"}
     cmd = sitl_command(out, duration, ports)
     with bounded_run(cmd, COLD_START_TIMEOUT_S, env=env) as result:
         assert_clean_exit(result, out)
+    assert "[cache] data saved to" in read_text(out / "kernels.log")
+    for v in SCENARIO.vessels:
+        log = read_text(out / f"autopilot-{v.id}.log")
+        assert "[cache] data loaded from" in log, f"autopilot {v.id} loaded no kernel"
+        assert "[cache] data saved to" not in log, f"autopilot {v.id} compiled a kernel"
     t, ids, states, _ = read_trajectories_csv(out / "trajectories.csv")
     ref = inprocess.run(SCENARIO, gains_by_name("default"), duration, 0.01)
     rows = {int(v): k for k, v in enumerate(ids)}
