@@ -323,11 +323,12 @@ class FormationRecorder(Closable):
         self._file: rr.RecordingStream | None = None
         self._viewer: rr.RecordingStream | None = None
         self._viewer_proc: subprocess.Popen[bytes] | None = None
-        self._blueprints = _BlueprintStore(self.config.application_id) if primary else None
+        self._blueprints: _BlueprintStore | None = None  # the file's
         if path is not None:
             self._file = self._stream(recording_id)
             self._file.save(path)
-            if self._blueprints is not None:  # framed on the start; again at close, on the run
+            if primary:  # framed on the start; again at close, on the whole run
+                self._blueprints = _BlueprintStore(self.config.application_id)
                 self._blueprints.send(self.blueprint(), self._file)
         if spawn:
             try:
