@@ -576,13 +576,14 @@ def _start_fleet(
     stack: Stack,
     placement: Placement,
     gcs: subprocess.Popen[str],
-) -> tuple[subprocess.Popen[str], dict[int, list[str]]]:
+) -> tuple[subprocess.Popen[str], dict[int, list[str]], SlowNotice]:
     """The simulator and the headless ground station (both ready: they start side by side,
     so that neither waits for the other's imports), the router if there is one (ready),
     the autopilots' numba kernels compiled once (beside them: `kernels_argv`), then one
     autopilot per vessel, which load them from the cache (five compiling the same kernels
-    at once took minutes of CPU on two cores); the simulator's process and each vessel's
-    autopilot arguments."""
+    at once took minutes of CPU on two cores); the simulator's process, each vessel's
+    autopilot arguments and the notice, given if the rest takes long, that says why (the
+    first step ends it)."""
     kernels_args = kernels_argv(args, scenario, placement)
     kernels = stack.start("kernels", PROGRAMS["autopilot"][1], kernels_args)
     sim_args = sim_argv(args, out, placement)
@@ -594,11 +595,21 @@ def _start_fleet(
         router_args = router_argv(placement)
         router = stack.start("router", PROGRAMS["router"][1], router_args, pipe_stdout=True)
         _wait_ready(stack, "router", router)
-    _wait_exit(stack, "kernels", kernels)
+    starting = SlowNotice(  # from here: a port clash of the simulator stays one line
+        f"starting {len(scenario.vessels)} autopilots and arming them (a first run compiles "
+        "their numba kernels, once for all: about 20 s idle, minutes on a busy machine; "
+        "later runs start in seconds)",
+        after_s=5.0,
+    )
+    try:
+        _wait_exit(stack, "kernels", kernels)
+    except BaseException:  # it failed, or Ctrl-C: no notice after the error
+        starting.done("stopped")
+        raise
     autopilots = {v.id: autopilot_argv(args, scenario, v.id, placement) for v in scenario.vessels}
     for vid, argv in autopilots.items():
         stack.start(f"autopilot-{vid}", PROGRAMS["autopilot"][1], argv)
-    return sim, autopilots
+    return sim, autopilots, starting
 
 
 def _main(argv: list[str] | None) -> int:
@@ -737,18 +748,8 @@ def _run(
     process_faults: list[ProcessFault],
     placement: Placement,
 ) -> int:
-    starting = SlowNotice(
-        f"starting the simulator and {len(scenario.vessels)} autopilots and arming them (a "
-        "first run compiles the numba kernels, once for all autopilots: about 20 s idle, "
-        "minutes on a busy machine; later runs start in seconds)",
-        after_s=5.0,
-    )
-    try:
-        gcs = _start_gcs(args, scenario, out, stack, placement)
-        sim, autopilot_args = _start_fleet(args, scenario, out, stack, placement, gcs)
-    except BaseException:  # a child that failed to start, or Ctrl-C: no notice after it
-        starting.done("stopped")
-        raise
+    gcs = _start_gcs(args, scenario, out, stack, placement)
+    sim, autopilot_args, starting = _start_fleet(args, scenario, out, stack, placement, gcs)
     schedule = FaultSchedule(process_faults, stack, autopilot_args)
     steps = round(args.duration / args.dt) + 1
     bar = tqdm(
