@@ -14,6 +14,7 @@ import numpy as np
 
 from autopilot.gains import add_gains_option, gains_by_name
 from vehicle_sim.base.cli_common import (
+    EXIT_STDOUT_CLOSED,
     SlowNotice,
     non_negative_float,
     output_dir,
@@ -284,8 +285,8 @@ def console() -> NoReturn:
     try:
         sys.stdout.flush()
         sys.stderr.flush()
-    except OSError:  # the reader of stdout has gone (asv-run ... | head -1)
-        code = code or 1
+    except OSError:  # its reader went after run_main's last look (asv-run ... | head -1)
+        code = code or EXIT_STDOUT_CLOSED
     os._exit(code)
 
 
