@@ -82,7 +82,7 @@ def test_every_child_parses_what_the_launcher_builds(name: str) -> None:
     assert (sim.link_faults, sim.fault_seed) == (args.link_faults, args.fault_seed)
     assert sim.wait_armed != args.user_arms  # with --user-arms it runs the vessels disarmed
     assert sim.out == OUT and sim.recording_id == args.recording_id
-    assert sim.rrd == OUT / "sim.rrd"
+    assert sim.rrd == OUT / "sim.rrd" and sim.no_compact  # compacted as the parts merge
 
     for vessel in scenario.vessels:
         argv = launch.autopilot_argv(args, scenario, vessel.id, placement)
@@ -111,6 +111,11 @@ def test_every_child_parses_what_the_launcher_builds(name: str) -> None:
         key = args.signing_key.resolve() if args.signing_key else None
         assert ap.signing_key == key
         assert not ap.armed_at_start  # the ground station arms the fleet
+
+    kernels = autopilot_cli.parser().parse_args(launch.kernels_argv(args, scenario, placement))
+    assert kernels.compile_only and not ap.compile_only
+    assert (kernels.scenario, kernels.dt, kernels.gains) == (args.scenario, args.dt, args.gains)
+    assert kernels.controller == args.controller
 
     gcs = gcs_cli.parser().parse_args(launch.gcs_argv(args, scenario, OUT, placement))
     assert gcs.listen == ("127.0.0.1", args.gcs_port)

@@ -26,7 +26,9 @@ from sitl_helpers import (
 from test_recording import (
     PLANT_ENTITIES,
     _seconds,
+    activated_blueprints,
     archetypes,
+    blueprint_rows,
     blueprints,
     recording_names,
     rrd,
@@ -248,12 +250,18 @@ def test_merge_recordings(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> No
     assert verified(out)
     assert recording_stores(out) == ["merged"]
     assert len(blueprints(out)) == 1 and recording_names(out) == ["paper-line"]
+    assert blueprint_rows(out) == [2] and len(activated_blueprints(out)) == 1
     found = archetypes(out)
     assert set(PLANT_ENTITIES) | {f"{e}/1" for e in TELEMETRY} <= set(found)
     merged = timelines(out)
     for entity in PLANT_ENTITIES:
         assert sim_chunks[entity][0] == 100 and merged[entity][0] == 1, entity
         assert merged[entity][1:] == sim_chunks[entity][1:], entity  # every row kept
+
+    _plant_part(sim, "alone", steps=1000, chunk=10)  # a standalone asv-sim's, in place
+    assert merge_recordings([sim], sim) == MergeResult(True, "sim.rrd: compacted")
+    assert verified(sim) and not list(tmp_path.glob("*.merging.rrd"))
+    assert all(timelines(sim)[entity][0] == 1 for entity in PLANT_ENTITIES)
 
     _plant_part(sim, "cut")
     _telemetry_part(gcs, "cut")
