@@ -47,7 +47,10 @@ _TAB_BAR_Y = (40, 60)  # the row of view titles and tabs, in CSS pixels from the
 _TAB_GAP_PX = 12  # wider than a word space or the icon-to-title gap, narrower than between tabs
 _MIN_TAB_PX = 20  # a tab's icon and title are wider; the overflow arrow is narrower
 _INK = 40  # a pixel this much brighter or darker than the bar's background is text or icon
-_BLANK_STD = 5.0  # a page whose grey levels vary less is blank (the viewer not drawn yet)
+# the time panel's play bar, in CSS pixels from the bottom: drawn once data has come (the
+# blueprint, sent when the file opens, lays out empty views before that)
+_TIME_BAR_FROM_BOTTOM = (30, 10)
+_BAR_STD = 10.0  # grey levels varying less in that band: no play bar yet
 
 
 def _free_port() -> int:
@@ -94,8 +97,9 @@ def _pixels(png: bytes) -> np.ndarray:
 
 def _settle(page: Page, width: int, timeout_s: float) -> bytes:
     """A screenshot once two in a row, 1 s apart, equal the one before them (the software
-    renderer takes seconds per frame, and data streams in) and the page is not blank;
-    the pointer moves a pixel each time so that the viewer repaints."""
+    renderer takes seconds per frame, and data streams in) and the time panel's play bar
+    is drawn (empty views wait for the data); the pointer moves a pixel each time so
+    that the viewer repaints."""
     shots: list[bytes] = []
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -103,7 +107,8 @@ def _settle(page: Page, width: int, timeout_s: float) -> bytes:
         time.sleep(1.0)
         shots.append(page.screenshot())
         stable = len(shots) >= 3 and shots[-1] == shots[-2] == shots[-3]
-        if stable and _pixels(shots[-1]).std() > _BLANK_STD:
+        top, bottom = _TIME_BAR_FROM_BOTTOM
+        if stable and _pixels(shots[-1])[-top:-bottom].std() > _BAR_STD:
             return shots[-1]
     raise SystemExit(f"look_recording: the viewer did not settle in {timeout_s:g} s")
 
