@@ -22,13 +22,25 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numba import njit
 
-from autopilot.formation_controller import FormationController, FormationOutput, FormationState
+from autopilot.formation_controller import (
+    FormationController,
+    FormationOutput,
+    FormationState,
+    _initial_filters,
+    formation_kernel,
+)
 from autopilot.gains import FormationGains, LeaderGains
-from autopilot.leader import LeaderAutopilot, LeaderOutput, LeaderState, PathGeometry
+from autopilot.leader import (
+    LeaderAutopilot,
+    LeaderOutput,
+    LeaderState,
+    PathGeometry,
+    leader_kernel,
+)
 from vehicle_sim.base.arrays import FloatArray
 from vehicle_sim.base.errors import ConfigError
 from vehicle_sim.plant.los import los_measurement, wrap
-from vehicle_sim.plant.model import ActuatorLimits
+from vehicle_sim.plant.model import ActuatorLimits, damping_terms
 from vehicle_sim.plant.paths import Path
 from vehicle_sim.plant.scenario import ControllerKind, Scenario, VesselSpec
 
@@ -340,6 +352,19 @@ class FleetControl:
 def vessel_control(scenario: Scenario, vessel_id: int, gains: FormationGains) -> FleetControl:
     """The controller of one vessel's autopilot (`VesselAutopilot`): a fleet of that vessel."""
     return FleetControl(scenario, (scenario.vessel(vessel_id),), gains)
+
+
+def kernels_cached() -> bool:
+    """Whether numba's cache holds, for the current sources, the kernels an autopilot calls
+    (a compiled overload in each index): then `compile_kernels` is not needed before a
+    stack starts. Reads numba's cache index as its dispatcher does before it loads
+    (`FunctionCache`, numba 0.68's layout: the index is empty when it is missing or
+    its source file changed); anything unexpected counts as not cached."""
+    kernels = (formation_kernel, _initial_filters, leader_kernel, measure, damping_terms)
+    try:
+        return all(bool(kernel._cache._cache_file._load_index()) for kernel in kernels)
+    except Exception:  # another numba: compile first, as on a cold cache
+        return False
 
 
 def compile_kernels(scenario: Scenario, gains: FormationGains, dt_s: float) -> None:

@@ -129,8 +129,9 @@ def test_cold_start_lockstep_matches_inprocess_runner(tmp_path):
     """A fresh install (CI's first run) has no compiled-kernel cache: the launcher has the
     autopilots' kernels compiled once (its `kernels` child) before it starts them, and
     every autopilot then loads them from the cache, compiling nothing (numba's cache log:
-    NUMBA_DEBUG_CACHE). In lockstep the compile must not change the result: the run
-    still agrees with the in-process runner."""
+    NUMBA_DEBUG_CACHE); a second start, on the warm cache, needs no such child. In
+    lockstep the compile must not change the result: the run still agrees with the
+    in-process runner."""
     duration = 2.0
     ports = port_plan(N)
     out = tmp_path / "run"
@@ -143,6 +144,14 @@ def test_cold_start_lockstep_matches_inprocess_runner(tmp_path):
         log = read_text(out / f"autopilot-{v.id}.log")
         assert "[cache] data loaded from" in log, f"autopilot {v.id} loaded no kernel"
         assert "[cache] data saved to" not in log, f"autopilot {v.id} compiled a kernel"
+    # the cache is warm now: the next start has no kernels child, its autopilots load
+    warm = tmp_path / "warm"
+    with bounded_run(sitl_command(warm, duration, ports), COLD_START_TIMEOUT_S, env=env) as again:
+        assert_clean_exit(again, warm)
+    assert not (warm / "kernels.log").exists()
+    for v in SCENARIO.vessels:
+        log = read_text(warm / f"autopilot-{v.id}.log")
+        assert "[cache] data loaded from" in log and "[cache] data saved to" not in log
     t, ids, states, _ = read_trajectories_csv(out / "trajectories.csv")
     ref = inprocess.run(SCENARIO, gains_by_name("default"), duration, 0.01)
     rows = {int(v): k for k, v in enumerate(ids)}

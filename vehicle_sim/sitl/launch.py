@@ -29,6 +29,7 @@ from typing import IO
 from tqdm import tqdm
 
 from autopilot.bus import ZENOH_PORT_BASE
+from autopilot.fleet import kernels_cached
 from autopilot.gains import add_gains_option
 from autopilot.geo import GeoOrigin
 from autopilot.mission import read_mission_file
@@ -579,13 +580,16 @@ def _start_fleet(
 ) -> tuple[subprocess.Popen[str], dict[int, list[str]], SlowNotice]:
     """The simulator and the headless ground station (both ready: they start side by side,
     so that neither waits for the other's imports), the router if there is one (ready),
-    the autopilots' numba kernels compiled once (beside them: `kernels_argv`), then one
-    autopilot per vessel, which load them from the cache (five compiling the same kernels
-    at once took minutes of CPU on two cores); the simulator's process, each vessel's
-    autopilot arguments and the notice, given if the rest takes long, that says why (the
-    first step ends it)."""
-    kernels_args = kernels_argv(args, scenario, placement)
-    kernels = stack.start("kernels", PROGRAMS["autopilot"][1], kernels_args)
+    the autopilots' numba kernels compiled once unless numba's cache holds them (beside
+    them: `kernels_argv`), then one autopilot per vessel, which load them from the cache
+    (five compiling the same kernels at once took minutes of CPU on two cores; loading
+    them once more before the autopilots start cost every warm start 1.5 s); the
+    simulator's process, each vessel's autopilot arguments and the notice, given if the
+    rest takes long, that says why (the first step ends it)."""
+    kernels = None
+    if not kernels_cached():
+        kernels_args = kernels_argv(args, scenario, placement)
+        kernels = stack.start("kernels", PROGRAMS["autopilot"][1], kernels_args)
     sim_args = sim_argv(args, out, placement)
     sim = stack.start("sim", PROGRAMS["sim"][1], sim_args, pipe_stdout=True)
     if not args.gcs:
@@ -602,7 +606,8 @@ def _start_fleet(
         after_s=5.0,
     )
     try:
-        _wait_exit(stack, "kernels", kernels)
+        if kernels is not None:
+            _wait_exit(stack, "kernels", kernels)
     except BaseException:  # it failed, or Ctrl-C: no notice after the error
         starting.done("stopped")
         raise
