@@ -12,10 +12,9 @@ import sys
 from pathlib import Path
 
 import pytest
-from test_scenario import FIGURES
+from test_scenario import assert_figures_and_recording_whole
 
 from vehicle_sim.base.cli_common import EXIT_STDOUT_CLOSED
-from vehicle_sim.output.rerun_cli import rerun_executable
 
 ENV = {**os.environ, "RERUN_ANALYTICS": "0"}
 
@@ -60,16 +59,7 @@ def _assert_run_complete(out: Path) -> None:
     assert metrics["scenario"] == "paper-line"
     rows = (out / "trajectories.csv").read_text(encoding="utf-8").splitlines()
     assert len(rows) == 1 + 201 * 5  # header, 0 .. 2 s at dt 0.01 s, 5 vessels
-    assert sorted(p.name for p in out.glob("*.png")) == FIGURES
-    for name in FIGURES:
-        data = (out / name).read_bytes()
-        assert data.startswith(b"\x89PNG") and data.endswith(b"IEND\xaeB`\x82"), name
-    exe = rerun_executable()
-    assert exe is not None
-    verify = subprocess.run(
-        [exe, "rrd", "verify", str(out / "formation.rrd")], capture_output=True, env=ENV
-    )
-    assert verify.returncode == 0, verify.stderr
+    assert_figures_and_recording_whole(out)
 
 
 @pytest.mark.usefixtures("warm_jit_cache")

@@ -291,14 +291,11 @@ FIGURES = [
 ]
 
 
-def test_cli_figures_and_recording_are_complete_when_it_returns(tmp_path):
-    """The figures and the recording are written by child processes while asv-run goes on
-    (vehicle_sim.runs.writers): when the command has returned, every file is whole."""
+def assert_figures_and_recording_whole(out: Path) -> None:
+    """Every figure of a run in `out` is a whole PNG file, and its formation.rrd passes
+    `rerun rrd verify`."""
     from vehicle_sim.output.rerun_cli import rerun_executable
 
-    out = tmp_path / "run"
-    proc = asv_run("--duration", "2", "--out", str(out), "--quiet", cwd=tmp_path)
-    assert proc.returncode == 0, proc.stderr
     assert sorted(p.name for p in out.glob("*.png")) == FIGURES
     for name in FIGURES:
         data = (out / name).read_bytes()
@@ -307,6 +304,16 @@ def test_cli_figures_and_recording_are_complete_when_it_returns(tmp_path):
     assert exe is not None
     verify = subprocess.run([exe, "rrd", "verify", str(out / "formation.rrd")], capture_output=True)
     assert verify.returncode == 0, verify.stderr
+
+
+def test_cli_figures_and_recording_are_complete_when_it_returns(tmp_path):
+    """The figures and the recording are written by child processes while asv-run goes on
+    (vehicle_sim.runs.writers): when the command has returned, every file is whole."""
+
+    out = tmp_path / "run"
+    proc = asv_run("--duration", "2", "--out", str(out), "--quiet", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert_figures_and_recording_whole(out)
     assert f"figures: {out / 'fig*.png'}" in proc.stdout
     assert f"recording: rerun {out / 'formation.rrd'}" in proc.stdout
 
