@@ -128,7 +128,10 @@ def process_sockets(pid: int) -> ProcessSockets:
             col = inode_column[table]
             if len(cols) > col and cols[col].isdigit() and int(cols[col]) in inodes:
                 other.setdefault(int(cols[col]), table)
-    for inode in inodes - seen - set(other):
+    # in no table: closed between the listing of its fds and the reading of the tables
+    # (then it is not open now, and was in a table while it was, or never bound), or of
+    # another family (still open)
+    for inode in (inodes - seen - set(other)) & socket_inodes(pid):
         other[inode] = "unknown"
     return ProcessSockets(pid, tuple(inet), other)
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 import pytest
 from proc_sockets import InetSocket, cmdline, descendants, process_sockets, python_module
@@ -37,14 +38,16 @@ def stack_processes(launcher_pid: int) -> dict[int, str]:
     """pid -> role ("launcher", "sim", "autopilot-<id>", "gcs", "router", or the module)."""
     roles = {launcher_pid: "launcher"}
     for pid in descendants(launcher_pid):
-        module = python_module(pid) or "?"
+        args = cmdline(pid)
+        if not args:  # it has ended (a zombie has no command line, and no socket)
+            continue
+        module = python_module(pid) or Path(args[0]).name
         role = {
             "vehicle_sim.sitl.sim_cli": "sim",
             "autopilot.router_cli": "router",
             "gcs.cli": "gcs",
         }.get(module, module)
         if module == "autopilot.cli":
-            args = cmdline(pid)
             role = f"autopilot-{args[args.index('--id') + 1]}"
         roles[pid] = role
     return roles
