@@ -22,8 +22,11 @@ from vehicle_sim.base.cli_common import (
     run_main,
 )
 from vehicle_sim.base.errors import ConfigError
-from vehicle_sim.output.recording_options import add_recording_options, recorder_from_args
-from vehicle_sim.output.rerun_cli import RRD_NAME
+from vehicle_sim.output.recording_options import (
+    add_recording_options,
+    recorder_from_args,
+    rrd_path,
+)
 from vehicle_sim.output.run_output import (
     clear_stale_outputs,
     fleet_metrics,
@@ -144,9 +147,8 @@ def _recording_writer(args: argparse.Namespace, out: Path) -> list[ChildWriter[R
     step: it computes ρ, λ with a compiled kernel that the parent has loaded by then."""
     if args.no_rrd and not args.spawn:
         return []
-    return [
-        ChildWriter(f"the recording {args.rrd or out / RRD_NAME}", lambda: _recording(args, out))
-    ]
+    what = f"the recording {rrd_path(args, out) or 'for the viewer'}"
+    return [ChildWriter(what, lambda: _recording(args, out))]
 
 
 def _main(argv: list[str] | None) -> int:
@@ -254,7 +256,7 @@ def _run(
     if not args.no_figures:
         print(f"  figures: {out / 'fig*.png'}")
     if not args.no_rrd:
-        print(f"  recording: rerun {args.rrd or out / RRD_NAME}")
+        print(f"  recording: rerun {rrd_path(args, out)}")
     return 0
 
 
